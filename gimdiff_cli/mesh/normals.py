@@ -1,0 +1,37 @@
+"""Vertex normals."""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Vertices that no face touches (a lone valid pixel) have no normal of their own; glTF wants unit
+# normals everywhere, so they get +Y.
+FALLBACK_NORMAL = np.array([0.0, 1.0, 0.0], np.float32)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """vertices: (V, 3), faces: (F, 3) -> (F, 3) float32 cross products (b - a) x (c - a): normals
+    scaled by twice the face area, pointing outwards for counter-clockwise faces."""
+    v = np.asarray(vertices, dtype=np.float32)
+    a, b, c = (np.take(v, faces[:, k], axis=0) for k in range(3))
+    return np.cross(b - a, c - a)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """vertices: (V, 3), faces: (F, 3) -> (V, 3) float32 unit normals, the area-weighted mean of
+    the normals of the faces around each vertex."""
+    from scipy import sparse
+
+    n_v, n_f = len(vertices), len(faces)
+    # Face-vertex incidence as a CSR matrix (one row per face, three entries): building it needs no
+    # sort, and its transpose times the face normals sums them onto the vertices in one pass.
+    incidence = sparse.csr_matrix(
+        (np.ones(3 * n_f, np.float32), faces.ravel(), np.arange(0, 3 * n_f + 1, 3)), shape=(n_f, n_v)
+    )
+    acc = np.asarray(incidence.T @ face_normals(vertices, faces), dtype=np.float64)
+    length = np.linalg.norm(acc, axis=1)
+    ok = length > 0
+    out = np.empty((n_v, 3), np.float32)
+    out[ok] = acc[ok] / length[ok, None]
+    out[~ok] = FALLBACK_NORMAL
+    return out
