@@ -139,6 +139,10 @@ def load_gim(path: str | os.PathLike) -> GeometryImage:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":  # an .npz is a zip archive; anything else np.load would take for a pickle
+        raise InputError(f"{path}: not a readable .npz file (it is not a zip archive)")
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {k: npz[k] for k in npz.files}

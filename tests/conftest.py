@@ -1,0 +1,57 @@
+"""Shared fixtures: small analytic GIMs and the Khronos glTF validator (through node)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gimdiff_cli.gim import GeometryImage
+
+REPO = Path(__file__).resolve().parents[1]
+VALIDATOR = REPO / "tests" / "validator"
+SHARED_MESHES = REPO.parent / "shared" / "meshes"
+
+
+def grid_gim(h: int, w: int, chart_cols: int = 1, gap: int = 0, seed: int = 0) -> GeometryImage:
+    """A GIM whose charts are vertical bands of a wavy sheet: `chart_cols` bands of equal width
+    separated by `gap` invalid columns. Positions are a smooth height field (unique per pixel);
+    albedo is random."""
+    rng = np.random.default_rng(seed)
+    i, j = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, z = j / max(w - 1, 1) - 0.5, 0.5 - i / max(h - 1, 1)
+    xyz = np.stack([x, 0.05 * np.sin(7 * x) * np.cos(5 * z), z], -1).astype(np.float32)
+    chart = np.full((h, w), -1, np.int32)
+    band = (w - gap * (chart_cols - 1)) // chart_cols
+    for k in range(chart_cols):
+        start = k * (band + gap)
+        chart[:, start:start + band] = k
+    mask = chart >= 0
+    xyz[~mask] = 0
+    albedo = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    return GeometryImage(xyz=xyz, mask=mask, albedo=albedo, chart=chart, meta={"source": "grid_gim"})
+
+
+@pytest.fixture(scope="session")
+def gltf_validate():
+    """A function that validates GLB files with the Khronos validator and returns its reports.
+
+    Skips where node is missing; where node is present the validator must be installed (the
+    README's test command does it), so that a missing install fails loudly instead of skipping.
+    """
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed: the glTF validator cannot run")
+    if not (VALIDATOR / "node_modules" / "gltf-validator").is_dir():
+        pytest.fail("gltf-validator is missing: run `npm install --prefix tests/validator`")
+
+    def validate(*paths: Path) -> list[dict]:
+        out = subprocess.run([node, str(VALIDATOR / "validate.js"), *map(str, paths)],
+                             capture_output=True, text=True, timeout=300, check=True)
+        return [json.loads(line) for line in out.stdout.splitlines()]
+
+    return validate

@@ -1,0 +1,106 @@
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO, SHARED_MESHES, grid_gim
+from gimdiff_cli.cli import COMMANDS
+from gimdiff_cli.gim import save_gim
+
+EXAMPLE = REPO / "examples" / "mushroom.npz"
+HEAVY = ("torch", "onnxruntime", "diffusers", "transformers", "trimesh", "scipy")
+
+
+def run(*args, cwd=None):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("GIMDIFF_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "gimdiff_cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
+
+
+def test_help_and_version_import_nothing_heavy():
+    code = (
+        "import sys\n"
+        "from gimdiff_cli.cli import main\n"
+        "for argv in (['--help'], ['--version'], *([c, '--help'] for c in %r)):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit as e:\n"
+        "        assert e.code == 0, (argv, e.code)\n"
+        "print(sorted(m for m in %r if m in sys.modules))\n"
+    ) % (sorted(COMMANDS), HEAVY)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-500:]
+
+
+def test_module_entry_point_and_version():
+    out = run("--version")
+    assert out.returncode == 0 and "gimdiff, version" in out.stdout
+    out = run("--help")
+    for name in COMMANDS:
+        assert name in out.stdout
+
+
+def test_extract_writes_the_mesh_and_prints_only_paths(tmp_path):
+    out = run("extract", EXAMPLE, "-o", tmp_path / "m.glb")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [str(tmp_path / "m.glb")]
+    assert "3 parts" in out.stderr
+    out = run("extract", EXAMPLE, "-o", tmp_path / "m.obj", "--merge-parts")
+    assert out.returncode == 0, out.stderr
+    assert [os.path.basename(l) for l in out.stdout.splitlines()] == ["m.mtl", "m.png", "m.obj"]
+    assert (tmp_path / "m.obj").read_text().count("\no ") == 1
+
+
+@pytest.mark.parametrize("make, args, words", [
+    (None, ["extract", "{tmp}/missing.npz", "-o", "{tmp}/o.glb"], "missing.npz: no such file"),
+    ("junk", ["extract", "{tmp}/junk.npz", "-o", "{tmp}/o.glb"], "junk.npz: not a readable .npz"),
+    ("empty", ["extract", "{tmp}/empty.npz", "-o", "{tmp}/o.glb"], "empty.npz: no surface"),
+    ("junk", ["info", "{tmp}/junk.npz"], "junk.npz: not a readable .npz"),
+    ("junkmesh", ["info", "{tmp}/junk.glb"], "junk.glb: cannot read as a mesh"),
+])
+def test_bad_input_gives_one_line_and_no_output(tmp_path, make, args, words):
+    if make == "junk":
+        (tmp_path / "junk.npz").write_bytes(b"\x00garbage")
+    elif make == "junkmesh":
+        (tmp_path / "junk.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
+    elif make == "empty":
+        save_gim(grid_gim(1, 1), tmp_path / "empty.npz")
+    before = set(tmp_path.iterdir())
+    out = run(*[a.format(tmp=tmp_path) for a in args])
+    assert out.returncode == 1
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("gimdiff: error: ") and words in lines[0], out.stderr
+    assert "Traceback" not in out.stderr and out.stdout == ""
+    assert set(tmp_path.iterdir()) == before, "nothing written"
+
+
+def test_bad_output_suffix_is_a_usage_error(tmp_path):
+    out = run("extract", EXAMPLE, "-o", tmp_path / "m.stl")
+    assert out.returncode == 2 and "m.stl: want a file ending in .glb or .obj" in out.stderr
+    assert not (tmp_path / "m.stl").exists()
+
+
+def test_info_on_a_gim_and_on_meshes(tmp_path):
+    out = run("info", EXAMPLE, "--json")
+    assert out.returncode == 0, out.stderr
+    facts = json.loads(out.stdout)
+    assert facts["kind"] == "geometry image" and facts["charts"] == 3 and facts["resolution"] == "256x256"
+    assert facts["valid_pixels"] > 0 and len(facts["bbox_min"]) == 3
+    run("extract", EXAMPLE, "-o", tmp_path / "m.glb")
+    facts = json.loads(run("info", tmp_path / "m.glb", "--json").stdout)
+    assert facts["kind"] == "mesh" and facts["parts"] == 3 and facts["textured"] is True
+    text = run("info", tmp_path / "m.glb").stdout
+    assert "parts: 3" in text and "textured: True" in text
+
+
+@pytest.mark.skipif(not (SHARED_MESHES / "wingnut" / "wingnut.obj").exists(), reason="shared meshes absent")
+def test_info_on_real_meshes():
+    facts = json.loads(run("info", SHARED_MESHES / "wingnut" / "wingnut.obj", "--json").stdout)
+    assert facts["faces"] == 6090 and facts["textured"] is False
+    facts = json.loads(run("info", SHARED_MESHES / "CesiumMilkTruck.glb", "--json").stdout)
+    assert facts["parts"] == 5 and facts["textured"] is True

@@ -1,0 +1,165 @@
+import itertools
+
+import numpy as np
+import pytest
+
+from conftest import grid_gim
+from gimdiff_cli.gim import GeometryImage
+from gimdiff_cli.mesh import extract_mesh, triangulate_gim
+from gimdiff_cli.mesh.normals import face_normals
+
+
+def canonical(tri):
+    """A triangle as a tuple of pixel ids, rotated so the smallest comes first (winding kept)."""
+    k = int(np.argmin(tri))
+    return tuple(int(t) for t in np.roll(tri, -k))
+
+
+def reference_triangles(xyz, labels):
+    """Per-block Sander triangulation written the slow, obvious way (test oracle)."""
+    h, w = labels.shape
+    out = set()
+    for i, j in itertools.product(range(h - 1), range(w - 1)):
+        p = {"a": (i, j), "b": (i, j + 1), "c": (i + 1, j), "d": (i + 1, j + 1)}
+        lab = {k: labels[v] for k, v in p.items()}
+        pid = {k: v[0] * w + v[1] for k, v in p.items()}
+        if min(lab.values()) >= 0 and len(set(lab.values())) == 1:
+            ad = np.sum((xyz[p["a"]] - xyz[p["d"]]) ** 2)
+            bc = np.sum((xyz[p["b"]] - xyz[p["c"]]) ** 2)
+            tris = [("a", "c", "d"), ("a", "d", "b")] if ad <= bc else [("a", "c", "b"), ("b", "c", "d")]
+        else:
+            tris = []
+            for omit, tri in (("b", "acd"), ("c", "adb"), ("d", "acb"), ("a", "bcd")):
+                ls = {lab[k] for k in tri}
+                if len(ls) == 1 and lab[tri[0]] >= 0 and lab[omit] != lab[tri[0]]:
+                    tris.append(tuple(tri))
+        for tri in tris:
+            out.add((lab[tri[0]], canonical(np.array([pid[k] for k in tri]))))
+    return out
+
+
+def triangles_as_pixels(parts, pixel_of_vertex):
+    out, start = set(), 0
+    for part in parts:
+        pix = pixel_of_vertex[start:start + len(part.vertices)]
+        for f in part.faces:
+            out.add((part.chart_id, canonical(pix[f])))
+        start += len(part.vertices)
+    return out
+
+
+@pytest.mark.parametrize("h, w", [(2, 2), (3, 5), (17, 15), (64, 48)])
+def test_full_chart_gives_two_triangles_per_block_and_keeps_positions(h, w):
+    gim = grid_gim(h, w)
+    parts, pix = triangulate_gim(gim.xyz, gim.mask, gim.chart)
+    assert len(parts) == 1
+    part = parts[0]
+    assert len(part.faces) == 2 * (h - 1) * (w - 1)
+    assert len(part.vertices) == h * w, "every valid pixel is a vertex"
+    assert np.array_equal(part.vertices, gim.xyz.reshape(-1, 3)[pix]), "positions are kept exactly"
+    i, j = np.divmod(pix, w)
+    np.testing.assert_array_equal(part.uv, np.stack([(j + 0.5) / w, 1 - (i + 0.5) / h], 1).astype(np.float32))
+    assert part.faces.dtype == np.int32 and part.faces.min() >= 0 and part.faces.max() < len(part.vertices)
+
+
+def test_every_2x2_configuration_matches_sanders_rules():
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(2, 2, 3)).astype(np.float32)
+    for bits in range(16):
+        mask = np.array([[bits & 1, bits & 2], [bits & 4, bits & 8]], bool)
+        chart = np.where(mask, 0, -1).astype(np.int32)
+        parts, _ = triangulate_gim(xyz, mask, chart)
+        n = sum(len(p.faces) for p in parts)
+        assert n == {4: 2, 3: 1}.get(int(mask.sum()), 0), f"mask {mask.tolist()}"
+
+
+def test_split_follows_the_shorter_3d_diagonal():
+    xyz = np.zeros((2, 2, 3), np.float32)
+    xyz[0, 0], xyz[0, 1], xyz[1, 0], xyz[1, 1] = [0, 0, 0], [1, 0, 0], [0, 0, -1], [1, 0, -1]
+    mask = np.ones((2, 2), bool)
+    for lift, short in ((0.0, "ad"), (1.0, "bc")):  # a tie takes a-d; lifting d lengthens a-d
+        xyz[1, 1, 1] = lift
+        (part,), pix = triangulate_gim(xyz, mask, None)
+        edges = {frozenset(pix[f][[k, (k + 1) % 3]]) for f in part.faces for k in range(3)}
+        diag = frozenset({0, 3}) if short == "ad" else frozenset({1, 2})
+        assert diag in edges, short
+
+
+def test_random_gims_match_the_reference():
+    rng = np.random.default_rng(42)
+    for trial in range(30):
+        h, w = rng.integers(2, 14, 2)
+        xyz = rng.normal(size=(h, w, 3)).astype(np.float32)
+        mask = rng.random((h, w)) < rng.uniform(0.3, 1.0)
+        chart = np.where(mask, rng.integers(0, 3, (h, w)), -1).astype(np.int32)
+        if trial % 3 == 0:  # big arbitrary ids must work too
+            chart = np.where(mask, chart * 1_000_003 + 7, -1).astype(np.int32)
+        parts, pix = triangulate_gim(xyz, mask, chart)
+        got = triangles_as_pixels(parts, pix)
+        ids = np.unique(chart[mask])
+        want = {(int(np.searchsorted(ids, lab)), tri) for lab, tri in reference_triangles(xyz, chart)}
+        assert got == want, f"trial {trial}"
+
+
+def test_never_joins_charts_or_wraps_at_the_border():
+    h, w = 6, 8
+    gim = grid_gim(h, w, chart_cols=2, gap=0)  # two charts touching, no gap
+    chart = gim.chart.copy()
+    chart[:, -1] = 0  # the last column belongs to chart 0: adjacent only by wrapping around
+    parts, pix = triangulate_gim(gim.xyz, gim.mask, chart)
+    start = 0
+    for part in parts:
+        p = pix[start:start + len(part.vertices)]
+        start += len(part.vertices)
+        assert np.all(chart.ravel()[p] == np.unique(chart)[part.chart_id])
+        i, j = np.divmod(p[part.faces], w)
+        assert np.all(np.ptp(j, axis=1) <= 1) and np.all(np.ptp(i, axis=1) <= 1)
+
+
+def test_winding_is_counter_clockwise_in_texture_space():
+    # Texture space (u right, v up) mapped to the plane z = 0: CCW faces have +z normals.
+    h, w = 9, 7
+    i, j = np.mgrid[0:h, 0:w]
+    xyz = np.stack([j, -i, np.zeros_like(i)], -1).astype(np.float32)
+    mask = np.random.default_rng(3).random((h, w)) < 0.8
+    parts, _ = triangulate_gim(xyz, mask, None)
+    for part in parts:
+        n = face_normals(part.vertices, part.faces)
+        assert np.all(n[:, 2] > 0) and np.allclose(n[:, :2], 0)
+
+
+def test_parts_from_mask_components_when_chart_is_absent():
+    gim = grid_gim(10, 20, chart_cols=3, gap=2)
+    parts, _ = triangulate_gim(gim.xyz, gim.mask, None)
+    assert [p.name for p in parts] == ["part_000", "part_001", "part_002"]
+    assert sum(len(p.faces) for p in parts) == 3 * 2 * 9 * 4  # three 10x5 bands
+    mesh = extract_mesh(GeometryImage.from_mask_components(gim.xyz, gim.mask, gim.albedo))
+    assert len(mesh.parts) == 3
+
+
+def test_charts_without_triangles_are_left_out_and_empty_gims_give_nothing():
+    mask = np.zeros((5, 5), bool)
+    mask[0, 0] = mask[2, 2] = mask[4, 0] = True  # lone pixels
+    xyz = np.zeros((5, 5, 3), np.float32)
+    parts, pix = triangulate_gim(xyz, mask, None)
+    assert parts == [] and len(pix) == 0
+    assert triangulate_gim(xyz, np.zeros((5, 5), bool), None)[0] == []
+    assert triangulate_gim(np.zeros((1, 5, 3), np.float32), np.ones((1, 5), bool), None)[0] == []
+
+
+def test_extract_mesh_normals_texture_and_merge():
+    gim = grid_gim(12, 30, chart_cols=3, gap=2)
+    mesh = extract_mesh(gim)
+    assert len(mesh.parts) == 3 and mesh.texture.shape == gim.albedo.shape
+    assert np.array_equal(mesh.texture[gim.mask], gim.albedo[gim.mask]), "valid texels unchanged"
+    bg = ~gim.mask
+    assert not np.array_equal(mesh.texture[bg], gim.albedo[bg]), "background bled from charts"
+    for part in mesh.parts:
+        np.testing.assert_allclose(np.linalg.norm(part.normals, axis=1), 1, atol=1e-5)
+        fn = face_normals(part.vertices, part.faces)
+        # Vertex normals agree with the faces around them.
+        assert np.all(np.sum(part.normals[part.faces[:, 0]] * fn, axis=1) > 0)
+    merged = extract_mesh(gim, merge_parts=True)
+    assert len(merged.parts) == 1
+    assert merged.num_faces == mesh.num_faces and merged.num_vertices == mesh.num_vertices
+    np.testing.assert_array_equal(merged.parts[0].vertices, np.concatenate([p.vertices for p in mesh.parts]))
