@@ -70,16 +70,18 @@ class MeshParts:
         if len(self.parts) <= 1:
             return self
         offsets = np.cumsum([0] + [len(p.vertices) for p in self.parts[:-1]])
-        cat = lambda key: (None if any(getattr(p, key) is None for p in self.parts)
-                           else np.concatenate([getattr(p, key) for p in self.parts]))
         part = MeshPart(
             name=name,
             vertices=np.concatenate([p.vertices for p in self.parts]),
             faces=np.concatenate([p.faces + np.int32(o) for p, o in zip(self.parts, offsets)]),
-            uv=cat("uv"),
-            normals=cat("normals"),
+            uv=self._concat("uv"),
+            normals=self._concat("normals"),
         )
         return replace(self, parts=[part])
+
+    def _concat(self, key: str) -> np.ndarray | None:
+        arrays = [getattr(p, key) for p in self.parts]
+        return None if any(a is None for a in arrays) else np.concatenate(arrays)
 
 
 def label_mask_components(mask: np.ndarray) -> np.ndarray:
