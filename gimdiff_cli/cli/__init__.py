@@ -16,6 +16,7 @@ from gimdiff_cli import __version__
 
 # name -> "module:attribute"; one module per command.
 COMMANDS = {
+    "convert": "gimdiff_cli.cli.convert:convert",
     "extract": "gimdiff_cli.cli.extract:extract",
     "info": "gimdiff_cli.cli.info:info",
 }

@@ -1,0 +1,92 @@
+"""`gimdiff convert`: meshes -> multi-chart geometry images (one file, or a folder in parallel)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from gimdiff_cli.cli._output import message, output_suffix, written
+
+
+def _shard(ctx, param, value):
+    if value is None:
+        return (0, 1)
+    try:
+        index, count = (int(x) for x in value.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"{value}: want I/N, e.g. 3/16") from None
+    if count < 1 or not 0 <= index < count:
+        raise click.BadParameter(f"{value}: want 0 <= I < N")
+    return (index, count)
+
+
+@click.command()
+@click.argument("mesh", type=click.Path(exists=True))
+@click.option("-o", "--output", required=True, type=click.Path(),
+              help="OUT.npz for one mesh; a folder when MESH is a folder.")
+@click.option("--resolution", default=768, show_default=True, type=click.IntRange(8, 4096), help="GIM size in pixels.")
+@click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
+              help="Also write a PNG: albedo | positions | charts (one mesh only).")
+@click.option("--report", is_flag=True, help="Measure the conversion: Chamfer distance and area ratio against the source.")
+@click.option("--min-manual-uv", default=0.0, show_default=True, type=click.FloatRange(0, 1),
+              help="Skip meshes whose hand-unwrapped area fraction is below this (the paper used 0.8).")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256), help="Parallel processes (folders).")
+@click.option("--shard", default=None, callback=_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
+@click.option("--captions", type=click.Path(exists=True, dir_okay=False),
+              help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
+def convert(mesh, output, resolution, preview, report, min_manual_uv, workers, shard, captions) -> None:
+    """Convert a textured mesh (GLB, glTF, OBJ, PLY, ...) into a geometry image, charts taken
+    from its own UV atlas; or every mesh under a folder, writing OUTDIR/manifest.jsonl."""
+    if Path(mesh).is_dir():
+        if preview:
+            raise click.BadParameter("--preview takes one mesh, not a folder", param_hint="--preview")
+        _convert_folder(Path(mesh), Path(output), resolution, workers, shard, captions, report, min_manual_uv)
+        return
+    if Path(output).suffix.lower() != ".npz":
+        raise click.BadParameter(f"{output}: want a file ending in .npz", param_hint="-o")
+    _convert_file(mesh, output, resolution, preview, report, min_manual_uv)
+
+
+def _convert_file(mesh, output, resolution, preview, report, min_manual_uv) -> None:
+    from exporters import atomic_write_bytes
+    from exporters.png import png_bytes
+    from gimdiff_cli.convert.pipeline import convert_mesh
+    from gimdiff_cli.gim import save_gim
+    from gimdiff_cli.preview import gim_panels
+
+    start = time.perf_counter()
+    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv)
+    r = result.report
+    for w in r["warnings"]:
+        message(f"warning: {w}")
+    paths = [save_gim(result.gim, output)]
+    if preview:
+        paths.append(atomic_write_bytes(preview, png_bytes(gim_panels(result.gim))))
+    message(f"{mesh}: {r['charts']} charts ({r['charts_mirrored']} mirrored, {r['charts_xatlas']} from xatlas), "
+            f"hand UVs {r['hand_uv_fraction']:.0%}, coverage {r['coverage']:.0%}, {time.perf_counter() - start:.2f} s")
+    if report:
+        from gimdiff_cli.convert.quality import conversion_quality
+
+        q = conversion_quality(mesh, result.gim)
+        message(f"{mesh}: Chamfer {q['chamfer_pct']:.4f} % of the diagonal, area ratio {q['area_ratio']:.4f}, "
+                f"p99 {q['p99_pct']:.3f} %")
+    written(paths)
+
+
+def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv) -> None:
+    from gimdiff_cli.convert.batch import MANIFEST, run_batch
+
+    def progress(n: int, total: int, row: dict) -> None:
+        reason = f": {row['reason']}" if row.get("reason") else ""
+        message(f"[{n}/{total}] {row['status']} {row['source']} ({row['seconds']:.1f} s){reason}")
+
+    summary = run_batch(root, outdir, resolution=resolution, workers=workers, shard=shard,
+                        captions=Path(captions) if captions else None, report=report,
+                        min_manual_uv=min_manual_uv, progress=progress)
+    message(f"{summary.ok} converted, {summary.skipped} skipped, {summary.errors} failed, "
+            f"{summary.already_done} already done -> {outdir / MANIFEST}")
+    written([row["output"] for row in summary.rows if row["status"] == "ok"] + [outdir / MANIFEST])
+    if summary.exit_code:
+        raise SystemExit(summary.exit_code)

@@ -1,0 +1,193 @@
+"""Batch conversion of a folder of meshes into GIMs, with a manifest.
+
+`OUTDIR/manifest.jsonl` holds one JSON row per input: source (path relative to the input folder),
+output, status (ok | skipped | error), reason, charts, hand_uv_fraction, chamfer_pct (with
+--report), seconds, and captions when a captions file names the object. Rows are appended with a
+single write each as inputs finish, so an interrupted run leaves a readable manifest; a rerun
+reads it and skips every input whose row says ok and whose output exists. Outputs mirror the
+input tree (`a/chair.glb` -> `OUTDIR/a/chair.npz`) so that equal names in different folders
+never collide.
+
+Sharding: `--shard I/N` keeps the inputs whose relative path hashes (SHA-1) to I modulo N, so
+the N jobs of a cluster array split any folder without coordination, and adding files to the
+folder never moves an existing file to another shard.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from gimdiff_cli.errors import InputError
+
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
+MANIFEST = "manifest.jsonl"
+
+
+@dataclass
+class BatchSummary:
+    ok: int = 0
+    skipped: int = 0
+    errors: int = 0
+    already_done: int = 0
+    rows: list[dict] = field(default_factory=list)
+
+    def count(self, status: str) -> None:
+        if status == "ok":
+            self.ok += 1
+        elif status == "skipped":
+            self.skipped += 1
+        else:
+            self.errors += 1
+
+    @property
+    def exit_code(self) -> int:
+        """0 when no input failed, 1 otherwise (skipped inputs are not failures)."""
+        return 1 if self.errors else 0
+
+
+def find_meshes(root: Path, shard: tuple[int, int] = (0, 1)) -> list[Path]:
+    """Mesh files under `root`, sorted, restricted to shard (I, N)."""
+    index, count = shard
+    found = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES
+                   and not any(part.startswith(".") for part in p.relative_to(root).parts))
+    if count == 1:
+        return found
+    return [p for p in found if shard_of(p.relative_to(root).as_posix(), count) == index]
+
+
+def shard_of(relative_path: str, count: int) -> int:
+    return int.from_bytes(hashlib.sha1(relative_path.encode()).digest()[:8], "big") % count
+
+
+def load_captions(path: Path) -> dict[str, list[str]]:
+    """Captions by object id from a CSV (columns id/source/uid/file and caption/text) or a JSONL
+    file (rows with id and caption or captions). An object id is matched against the input's
+    relative path without suffix, then its stem. Several rows per object are allowed."""
+    out: dict[str, list[str]] = {}
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"{path}: cannot read captions ({e.strerror})") from None
+    if path.suffix.lower() == ".jsonl":
+        rows = []
+        for n, line in enumerate(text.splitlines(), 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as e:
+                    raise InputError(f"{path}: line {n} is not JSON ({e.msg})") from None
+    else:
+        rows = list(csv.DictReader(text.splitlines()))
+    for n, row in enumerate(rows, 1):
+        key = next((row[k] for k in ("id", "uid", "source", "file", "object") if k in row), None)
+        caps = row.get("captions", row.get("caption", row.get("text")))
+        if key is None or caps is None:
+            raise InputError(f"{path}: row {n} has no id and caption columns (want id,caption)")
+        caps = [caps] if isinstance(caps, str) else list(caps)
+        out.setdefault(str(Path(str(key)).with_suffix("")), []).extend(c.strip() for c in caps if c.strip())
+    return out
+
+
+def read_manifest(outdir: Path) -> dict[str, dict]:
+    """The last row per source of an existing manifest (malformed lines are ignored)."""
+    rows: dict[str, dict] = {}
+    path = outdir / MANIFEST
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+            try:
+                row = json.loads(line)
+                rows[row["source"]] = row
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue
+    return rows
+
+
+def convert_one(task: tuple[str, str, str, int, float, bool]) -> dict:
+    """Convert one input in a worker process -> its manifest row (never raises)."""
+    src, rel, out, resolution, min_manual_uv, report = task
+    from gimdiff_cli.convert.pipeline import Rejected, convert_mesh
+    from gimdiff_cli.gim import save_gim
+
+    start = time.perf_counter()
+    row: dict = {"source": rel, "output": None, "status": "error", "reason": None}
+    try:
+        result = convert_mesh(src, resolution=resolution, min_manual_uv=min_manual_uv)
+        if report:
+            from gimdiff_cli.convert.quality import conversion_quality
+
+            result.report.update(conversion_quality(src, result.gim))
+        save_gim(result.gim, out)
+        r = result.report
+        row.update(status="ok", output=out, charts=r["charts"], hand_uv_fraction=r["hand_uv_fraction"],
+                   warnings=r["warnings"] or None)
+        if report:
+            row.update(chamfer_pct=r["chamfer_pct"], area_ratio=r["area_ratio"])
+    except Rejected as e:
+        row.update(status="skipped", reason=str(e))
+    except InputError as e:
+        row.update(reason=str(e))
+    except MemoryError:
+        row.update(reason=f"{src}: out of memory")
+    except Exception as e:  # a bug or a library failure on this input must not stop the batch
+        row.update(reason=f"{src}: internal error: {type(e).__name__}: {e}")
+    row["seconds"] = round(time.perf_counter() - start, 3)
+    return {k: v for k, v in row.items() if v is not None or k in ("output", "reason")}
+
+
+def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int = 1,
+              shard: tuple[int, int] = (0, 1), captions: Path | None = None, report: bool = False,
+              min_manual_uv: float = 0.0, progress: Callable[[int, int, dict], None] | None = None) -> BatchSummary:
+    """Convert every mesh under `root` into `outdir` (module docstring); returns the counts."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    caps = load_captions(captions) if captions else {}
+    done = read_manifest(outdir)
+    summary = BatchSummary()
+    tasks = []
+    for src in find_meshes(root, shard):
+        rel = src.relative_to(root).as_posix()
+        out = outdir / Path(rel).with_suffix(".npz")
+        prev = done.get(rel)
+        if prev and prev.get("status") == "ok" and out.is_file():
+            summary.already_done += 1
+            continue
+        tasks.append((str(src), rel, str(out), resolution, min_manual_uv, report))
+    manifest = os.open(outdir / MANIFEST, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        for n, row in enumerate(_run(tasks, workers), 1):
+            key = str(Path(row["source"]).with_suffix(""))
+            found = caps.get(key) or caps.get(Path(key).name)
+            if found:
+                row["captions"] = found
+            # One write per row: an interrupted run never leaves half a line behind.
+            os.write(manifest, (json.dumps(row) + "\n").encode())
+            summary.rows.append(row)
+            summary.count(row["status"])
+            if progress:
+                progress(n, len(tasks), row)
+    finally:
+        os.close(manifest)
+    return summary
+
+
+def _run(tasks: list, workers: int):
+    if workers <= 1 or len(tasks) <= 1:
+        for t in tasks:
+            yield convert_one(t)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(convert_one, t) for t in tasks]
+        try:
+            for f in as_completed(futures):
+                yield f.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise

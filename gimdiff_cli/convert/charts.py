@@ -1,0 +1,201 @@
+"""Charts from a mesh's own UV atlas: the locally invertible pieces of its UV mapping.
+
+Paper section 3.3.2: the UV map rho is not invertible as a whole (islands overlap, are mirrored
+or tiled, positions repeat with distinct UVs), but it is *locally* invertible, and its islands
+carry meaning. Two faces belong to one chart when they share a 3D edge with the same texture
+coordinates at both ends (so UV seams, where positions repeat with distinct UVs, cut charts) and
+their UV triangles lie on opposite sides of that edge (so creases, where the mapping folds back
+onto itself, cut charts too: the exact local-injectivity test for a piecewise-linear map, which
+the paper approximates with minima of a UV-access heat map). Faces of different materials never
+share a chart. Faces with no usable UVs (none, or a zero-area UV triangle) are unwrapped with
+xatlas, and xatlas's layout is charted by the same rule.
+
+Every chart is then mirrored when its UV triangles wind clockwise relative to the faces' own
+(outward) winding, so that the image's counter-clockwise triangles give outward normals, and
+scaled so that its area in chart units equals its 3D surface area (equal-area layout).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gimdiff_cli.convert.load import SourceMesh
+
+# Unit-box positions are welded on a 2^-20 grid (~1e-6): exact duplicates always agree, and a
+# seam's two sides are never closer than this in any real mesh.
+_WELD = 2.0 ** 20
+# UV triangles smaller than this (in UV units squared) carry no parameterisation: palette-style
+# textures map whole faces to one texel.
+MIN_UV_AREA = 1e-12
+# 3D faces smaller than this (unit box, squared) are degenerate and dropped.
+MIN_FACE_AREA = 1e-14
+
+
+@dataclass(frozen=True, eq=False)
+class Charts:
+    """Chart faces, ordered by chart.
+
+    face: (M,) int64 index of each chart face in the SourceMesh; chart: (M,) int32 chart id 0..K-1,
+    non-decreasing; coords: (M, 3, 2) float64 corner positions in chart units (counter-clockwise,
+    area equal to the 3D area, origin arbitrary); hand: (K,) bool, True where the chart comes
+    from the mesh's own UVs, False where xatlas made it; mirrored: (K,) bool; dropped: number of
+    degenerate source faces left out; hand_area_fraction: 3D area share of hand-unwrapped faces.
+    """
+
+    face: np.ndarray
+    chart: np.ndarray
+    coords: np.ndarray
+    hand: np.ndarray
+    mirrored: np.ndarray
+    dropped: int
+    hand_area_fraction: float
+
+    @property
+    def num_charts(self) -> int:
+        return len(self.hand)
+
+
+def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
+    """Split `mesh` into charts (module docstring). `unwrap`: optional (F,) bool of faces to
+    unwrap with xatlas even though they have UVs (charts that overlapped themselves)."""
+    area3 = triangle_areas_3d(mesh.corners)
+    keep = area3 > MIN_FACE_AREA
+    uv_area = signed_uv_areas(mesh.uv)
+    has_uv = keep & np.isfinite(uv_area) & (np.abs(uv_area) > MIN_UV_AREA)
+    if unwrap is not None:
+        has_uv &= ~unwrap
+    pos_id = _weld(mesh.corners.reshape(-1, 3), _WELD).reshape(-1, 3)
+
+    hand_faces = np.flatnonzero(has_uv)
+    hand_labels = _chart_labels(pos_id[hand_faces], mesh.uv[hand_faces], mesh.material[hand_faces])
+    parts = [(hand_faces, hand_labels, mesh.uv[hand_faces], True)]
+    auto_faces = np.flatnonzero(keep & ~has_uv)
+    if len(auto_faces):
+        auto_uv = _xatlas_uvs(mesh.corners[auto_faces], pos_id[auto_faces])
+        auto_labels = _chart_labels(pos_id[auto_faces], auto_uv, np.zeros(len(auto_faces), np.int32))
+        parts.append((auto_faces, auto_labels, auto_uv, False))
+
+    faces, charts, coords, hand = [], [], [], []
+    next_id = 0
+    for face_idx, labels, uv, is_hand in parts:
+        if len(face_idx) == 0:
+            continue
+        faces.append(face_idx)
+        charts.append(labels + next_id)
+        coords.append(uv)
+        n = int(labels.max()) + 1
+        hand.append(np.full(n, is_hand))
+        next_id += n
+    face = np.concatenate(faces)
+    chart = np.concatenate(charts).astype(np.int32)
+    order = np.argsort(chart, kind="stable")
+    face, chart = face[order], chart[order]
+    coords, mirrored = _orient_and_scale(np.concatenate(coords)[order], chart, area3[face], next_id)
+    total = area3[keep].sum()
+    return Charts(
+        face=face, chart=chart, coords=coords, hand=np.concatenate(hand), mirrored=mirrored,
+        dropped=int((~keep).sum()),
+        hand_area_fraction=float(area3[has_uv].sum() / total) if total > 0 else 0.0,
+    )
+
+
+def triangle_areas_3d(corners: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) -> (F,) triangle areas."""
+    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+
+
+def signed_uv_areas(uv: np.ndarray) -> np.ndarray:
+    """(F, 3, 2) -> (F,) signed areas, positive for counter-clockwise (u right, v up); NaN stays NaN."""
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def _weld(points: np.ndarray, grid: float) -> np.ndarray:
+    """(N, D) -> (N,) int64 ids, equal for points that fall in the same grid cell."""
+    q = np.round(points * grid).astype(np.int64)
+    q -= q.min(axis=0)
+    bits = max(int(q.max()).bit_length(), 1)
+    if bits * q.shape[1] <= 63:  # pack the cell into one int64: a 1D unique is ~10x faster
+        key = np.zeros(len(q), np.int64)
+        for k in range(q.shape[1]):
+            key = (key << bits) | q[:, k]
+        _, ids = np.unique(key, return_inverse=True)
+    else:
+        _, ids = np.unique(q, axis=0, return_inverse=True)
+    return ids.ravel()
+
+
+def _chart_labels(pos_id: np.ndarray, uv: np.ndarray, material: np.ndarray) -> np.ndarray:
+    """Connected components of faces under the chart rule. pos_id: (F, 3) welded corner ids,
+    uv: (F, 3, 2), material: (F,) -> (F,) labels 0..K-1."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(pos_id)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    uv_id = _weld(uv.reshape(-1, 2), 2.0 ** 24).reshape(-1, 3)
+    k0 = np.array([0, 1, 2])
+    k1 = np.array([1, 2, 0])
+    p0, p1 = pos_id[:, k0].ravel(), pos_id[:, k1].ravel()
+    t0, t1 = uv_id[:, k0].ravel(), uv_id[:, k1].ravel()
+    swap = p0 > p1
+    lo_p, hi_p = np.where(swap, p1, p0), np.where(swap, p0, p1)
+    lo_t, hi_t = np.where(swap, t1, t0), np.where(swap, t0, t1)
+    mat = np.repeat(material, 3)
+    face = np.repeat(np.arange(n), 3)
+    edge = np.tile(np.arange(3), n)
+    # Ids are < 3n, so (lo, hi) positions and (lo, hi) UVs each pack into one int64.
+    pos_key = lo_p * (3 * n) + hi_p
+    uv_key = lo_t * (3 * n) + hi_t
+    order = np.lexsort((uv_key, pos_key, mat))
+    key = np.stack([mat, pos_key, uv_key], axis=1)[order]
+    same = np.all(key[1:] == key[:-1], axis=1)
+    # An edge joins two faces only when exactly two edges carry its key (three or more is a
+    # non-manifold fan, which no chart can hold injectively).
+    starts = np.flatnonzero(np.concatenate([[True], ~same]))
+    counts = np.diff(np.concatenate([starts, [len(order)]]))
+    pair = starts[counts == 2]
+    fa, fb = face[order[pair]], face[order[pair + 1]]
+    ea, eb = edge[order[pair]], edge[order[pair + 1]]
+    # Opposite sides: the third corners' orientations about the shared UV edge differ in sign.
+    a_uv, b_uv = uv[fa, ea], uv[fa, (ea + 1) % 3]
+    side_a = _orient(a_uv, b_uv, uv[fa, (ea + 2) % 3])
+    side_b = _orient(a_uv, b_uv, uv[fb, (eb + 2) % 3])
+    ok = side_a * side_b < 0
+    adj = coo_matrix((np.ones(int(ok.sum())), (fa[ok], fb[ok])), shape=(n, n))
+    _, labels = connected_components(adj, directed=False)
+    return labels.astype(np.int64)
+
+
+def _orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Twice the signed area of the triangles (a, b, c), all (N, 2)."""
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+
+def _orient_and_scale(uv: np.ndarray, chart: np.ndarray, area3: np.ndarray, num_charts: int):
+    """Mirror clockwise charts (u -> -u) and scale each to equal area; chart is sorted."""
+    signed = signed_uv_areas(uv)
+    total_signed = np.bincount(chart, weights=signed, minlength=num_charts)
+    mirrored = total_signed < 0
+    coords = uv.copy()
+    coords[mirrored[chart], :, 0] *= -1.0
+    uv_area = np.bincount(chart, weights=np.abs(signed), minlength=num_charts)
+    a3 = np.bincount(chart, weights=area3, minlength=num_charts)
+    scale = np.sqrt(a3 / np.maximum(uv_area, 1e-300))
+    coords *= scale[chart][:, None, None]
+    return coords, mirrored
+
+
+def _xatlas_uvs(corners: np.ndarray, pos_id: np.ndarray) -> np.ndarray:
+    """Unwrap faces (F, 3, 3) with xatlas over their welded connectivity -> (F, 3, 2) UVs."""
+    import xatlas
+
+    ids, inverse = np.unique(pos_id.ravel(), return_inverse=True)
+    vertices = np.zeros((len(ids), 3), np.float32)
+    vertices[inverse] = corners.reshape(-1, 3)
+    faces = inverse.reshape(-1, 3).astype(np.uint32)
+    _, indices, uvs = xatlas.parametrize(vertices, faces)
+    return uvs.astype(np.float64)[indices]

@@ -1,0 +1,26 @@
+"""Pictures of a GIM: albedo | positions | charts side by side, for a quick look (numpy only)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gimdiff_cli.gim import GeometryImage
+
+BACKGROUND = np.array([40, 40, 40], np.uint8)
+
+
+def gim_panels(gim: GeometryImage) -> np.ndarray:
+    """-> (H, 3 W + 2 pad, 3) uint8: the albedo atlas, positions as colours (unit box x, y, z ->
+    r, g, b), and chart ids in distinct colours; background dark grey."""
+    h, w = gim.resolution
+    albedo = np.where(gim.mask[..., None], gim.albedo, BACKGROUND)
+    pos = np.clip((gim.xyz + 0.5) * 255.0, 0, 255).astype(np.uint8)
+    pos = np.where(gim.mask[..., None], pos, BACKGROUND)
+    # A fixed hash of the chart id gives each chart a stable, well-spread colour.
+    ids = gim.chart.astype(np.uint64)
+    hashed = (ids * np.uint64(2654435761)) % np.uint64(2**24)
+    colour = np.stack([(hashed >> np.uint64(s)) & np.uint64(255) for s in (16, 8, 0)], -1).astype(np.uint8)
+    colour = (colour // 2 + 96).astype(np.uint8)
+    charts = np.where(gim.mask[..., None], colour, BACKGROUND)
+    pad = np.full((h, 4, 3), 255, np.uint8)
+    return np.concatenate([albedo, pad, pos, pad, charts], axis=1)
