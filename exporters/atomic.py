@@ -12,6 +12,9 @@ import tempfile
 from pathlib import Path
 
 
+TMP_SUFFIX = ".tmp"
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write `data` to `path` atomically and return the path."""
     return atomic_write_files({path: data})[0]
@@ -30,7 +33,7 @@ def atomic_write_files(files: dict[str | os.PathLike, bytes]) -> list[Path]:
         for target, data in files.items():
             target = Path(target)
             target.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}-", suffix=TMP_SUFFIX, dir=target.parent)
             staged.append((tmp, target))
             os.chmod(tmp, mode)
             with os.fdopen(fd, "wb") as f:
@@ -51,3 +54,31 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, min_age_s: float = 120.0) -> int:
+    """Delete temporary files that a killed writer (kill -9, power loss) left under `folder`:
+    ours (`.NAME.PID-XXXX.tmp`), whose process is gone and which are older than `min_age_s`
+    (the age guards writers on other hosts of a shared filesystem). Returns how many."""
+    import re
+    import time
+
+    removed = 0
+    pattern = re.compile(r"^\..+\.(\d+)-[^.]+\.tmp$")
+    for path in Path(folder).rglob(f".*{TMP_SUFFIX}"):
+        m = pattern.match(path.name)
+        if not m or time.time() - path.stat().st_mtime < min_age_s or _alive(int(m.group(1))):
+            continue
+        path.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -38,8 +38,12 @@ class LazyGroup(click.Group):
         return getattr(importlib.import_module(module), attr)
 
     def invoke(self, ctx: click.Context):
+        import signal
+
         from gimdiff_cli.errors import InputError
 
+        # `kill` (SIGTERM) unwinds like Ctrl-C, so that temporary files are removed on the way out.
+        signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             return super().invoke(ctx)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
@@ -55,6 +59,10 @@ class LazyGroup(click.Group):
             if os.environ.get("GIMDIFF_DEBUG"):
                 raise
             _fail(f"internal error: {type(e).__name__}: {e} (set GIMDIFF_DEBUG=1 for the traceback)", EXIT_INTERNAL)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _fail(message: str, code: int) -> None:

@@ -146,7 +146,10 @@ def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int =
               shard: tuple[int, int] = (0, 1), captions: Path | None = None, report: bool = False,
               min_manual_uv: float = 0.0, progress: Callable[[int, int, dict], None] | None = None) -> BatchSummary:
     """Convert every mesh under `root` into `outdir` (module docstring); returns the counts."""
+    from exporters.atomic import remove_stale_temporaries
+
     outdir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(outdir)
     caps = load_captions(captions) if captions else {}
     done = read_manifest(outdir)
     summary = BatchSummary()

@@ -14,9 +14,9 @@ and its bounding box lands at `offsets` = (x0 + margin, y0 + margin), so its pix
 [offset, offset + w * s] lies within the pixel centres x0 + margin .. x1 - 1 - margin (ceil(w s)
 + 1 of them: a chart spanning exactly n pixel steps covers n + 1 centres) and `margin` free
 pixels remain on every side for the boundary ring. Boxes lie inside [0, R) and any two are
-separated by at least `gap` empty pixels along x or along y, so that no 2 x 2 block of pixels
-touches two charts. Turning a chart is the quarter turn (u, v) -> (h - v, u) of its points
-relative to its bounding-box minimum: a rotation, so it keeps the winding of the triangles.
+separated by at least `gap` empty pixels along x or along y (gap >= 1 already keeps every 2 x 2
+block of pixels off two charts at once). Turning a chart is the quarter turn (u, v) -> (h - v, u)
+of its points relative to its bounding-box minimum: a rotation, so it keeps triangle winding.
 
 The packer is a skyline bottom-left packer over boxes grown by `gap` on their far sides inside
 an (R + gap) square (so that the growth of the last row and column is allowed to fall outside
@@ -65,7 +65,7 @@ def min_area_rotation(points: np.ndarray) -> float:
     # Rotating by minus an edge's direction lays that edge along the x axis.
     angles = (-np.arctan2(edges[:, 1], edges[:, 0]) + np.pi / 4) % (np.pi / 2) - np.pi / 4
     areas = np.empty(len(angles))
-    step = max(1, (1 << 22) // len(hull))  # bounds the (edges, hull) projection block in memory
+    step = max(1, (1 << 20) // len(hull))  # bounds the (edges, hull) projection block in memory
     for i in range(0, len(angles), step):
         c, s = np.cos(angles[i:i + step, None]), np.sin(angles[i:i + step, None])
         x = c * hull[:, 0] - s * hull[:, 1]
@@ -131,8 +131,12 @@ def pack_charts(
         raise ValueError(f"chart sizes have shape {sizes.shape}, want (K, 2) with K >= 1")
     if not (np.isfinite(sizes).all() and (sizes >= 0).all()):
         raise ValueError(f"chart sizes must be finite and >= 0, got min {sizes.min()}, max {sizes.max()}")
-    if gap < 0 or margin < 0 or min_pixels < 0:
-        raise ValueError(f"gap {gap}, margin {margin} and min_pixels {min_pixels} must be >= 0")
+    for name, value in (("resolution", resolution), ("gap", gap), ("margin", margin)):
+        if int(value) != value or value < 0:
+            raise ValueError(f"{name} is {value}, want an integer >= 0")
+    if not min_pixels >= 0:
+        raise ValueError(f"min_pixels is {min_pixels}, want >= 0")
+    resolution, gap, margin = int(resolution), int(gap), int(margin)
     num, longest = len(sizes), float(sizes.max())
     if longest == 0:
         raise ValueError(f"all {num} charts have zero size")
@@ -140,9 +144,10 @@ def pack_charts(
         raise InputError(f"resolution {resolution} is below the smallest chart box, {2 + 2 * margin} pixels")
     side = resolution + gap  # the image plus the gap that the last boxes' growth may overhang
     extra = 1 + 2 * margin
+    too_many = f"{num} charts cannot fit into a {resolution} x {resolution} image, even at one pixel each"
     s_hi = _scale_bound(sizes, resolution, gap, margin)
     if s_hi <= 0:
-        raise InputError(f"{num} charts cannot fit into a {resolution} x {resolution} image, even at one pixel each")
+        raise InputError(too_many)
     # Below this scale every box is as small as it gets, so a failure there is final.
     s_min = min(s_hi, 0.5 / longest)
     # Longest side first (shorter side breaking ties): the order is the same at every scale.
@@ -153,7 +158,7 @@ def pack_charts(
         return (wh, *_skyline(wh[:, 0] + gap, wh[:, 1] + gap, side, order))
 
     lo, hi, h_lo, h_hi, best = 0.0, s_hi, 0, 0, None
-    s = s_hi
+    s, fails, last_width = s_hi, 0, np.inf
     for _ in range(_MAX_PACKINGS):
         wh, xy, turned, height = pack(s)
         if height <= side:
@@ -164,18 +169,22 @@ def pack_charts(
             break
         if lo == 0:
             if s <= s_min:
-                raise InputError(
-                    f"{num} charts cannot fit into a {resolution} x {resolution} image, even at one pixel each"
-                )
+                raise InputError(too_many)
             # Nothing fits yet. The packed height grows about linearly with the scale, plus a
-            # constant from the fixed per-box pixels, so shrinking in proportion still
-            # overshoots a little; shrink once more by the tolerance.
-            s = max(s * side / height * (1 - SCALE_TOLERANCE), s_min)
+            # constant from the fixed pixels of every box, so shrinking in proportion overshoots
+            # a little: shrink by the tolerance more. Where that constant dominates, the height
+            # hardly moves, so the shrink is also at least 5 %, 10 %, 19 %, 34 % ... in turn.
+            s = max(s * min(side / height * (1 - SCALE_TOLERANCE), 0.95 ** (2**fails)), s_min)
+            fails += 1
+        elif hi - lo > 0.5 * last_width:
+            # The last step did not halve the bracket (the height jumps where a row of charts
+            # overflows, which fools the secant): bisect, in log scale for relative precision.
+            last_width, s = hi - lo, float(np.sqrt(lo * hi))
         else:
             # Secant on the packed height between the bracket ends, aimed at the image side and
-            # kept in the inner part of the bracket so that every step shrinks it.
+            # kept inside the bracket.
             t = (side - h_lo) / max(h_hi - h_lo, 1)
-            s = lo + (hi - lo) * min(max(t, 0.2), 0.8)
+            last_width, s = hi - lo, lo + (hi - lo) * min(max(t, 0.1), 0.9)
     if best is None:
         raise RuntimeError(f"scale search for {num} charts did not converge")
     s, wh, xy, turned = best
