@@ -104,3 +104,33 @@ def test_info_on_real_meshes():
     assert facts["faces"] == 6090 and facts["textured"] is False
     facts = json.loads(run("info", SHARED_MESHES / "CesiumMilkTruck.glb", "--json").stdout)
     assert facts["parts"] == 5 and facts["textured"] is True
+
+
+def test_convert_one_mesh_with_preview_and_report(tmp_path):
+    from convert_meshes import cube_six_islands, save
+
+    src = save(cube_six_islands(), tmp_path / "cube.glb")
+    out = run("convert", src, "-o", tmp_path / "cube.npz", "--resolution", "96", "--preview",
+              tmp_path / "cube.png", "--report")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [str(tmp_path / "cube.npz"), str(tmp_path / "cube.png")]
+    assert "6 charts" in out.stderr and "Chamfer" in out.stderr
+    facts = json.loads(run("info", tmp_path / "cube.npz", "--json").stdout)
+    assert facts["charts"] == 6 and facts["meta"]["convert"]["hand_uv_fraction"] == 1.0
+    from PIL import Image
+
+    assert Image.open(tmp_path / "cube.png").size == (96 * 3 + 8, 96)
+    # The GIM extracts back into a six-part mesh.
+    assert run("extract", tmp_path / "cube.npz", "-o", tmp_path / "back.glb").returncode == 0
+    assert json.loads(run("info", tmp_path / "back.glb", "--json").stdout)["parts"] == 6
+
+
+def test_convert_bad_input_and_usage(tmp_path):
+    (tmp_path / "bad.glb").write_bytes(b"glTF broken")
+    out = run("convert", tmp_path / "bad.glb", "-o", tmp_path / "o.npz")
+    assert out.returncode == 1 and "bad.glb: cannot read as a mesh" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "o.npz").exists()
+    out = run("convert", tmp_path / "bad.glb", "-o", tmp_path / "o.glb")
+    assert out.returncode == 2 and "want a file ending in .npz" in out.stderr
+    out = run("convert", tmp_path, "-o", tmp_path / "out", "--shard", "3/2")
+    assert out.returncode == 2 and "want 0 <= I < N" in out.stderr

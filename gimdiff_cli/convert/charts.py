@@ -29,6 +29,9 @@ _WELD = 2.0 ** 20
 # UV triangles smaller than this (in UV units squared) carry no parameterisation: palette-style
 # textures map whole faces to one texel.
 MIN_UV_AREA = 1e-12
+# A chart stretched by more than 4x (relative to itself) over this share of its area is split
+# into bands of similar stretch.
+_NONUNIFORM = 0.1
 # 3D faces smaller than this (unit box, squared) are degenerate and dropped.
 MIN_FACE_AREA = 1e-14
 
@@ -70,6 +73,10 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
 
     hand_faces = np.flatnonzero(has_uv)
     hand_labels = _chart_labels(pos_id[hand_faces], mesh.uv[hand_faces], mesh.material[hand_faces])
+    bands = _stretch_bands(hand_labels, area3[hand_faces], np.abs(uv_area[hand_faces]))
+    if bands is not None:  # split strongly non-uniform charts into bands of similar stretch
+        key = mesh.material[hand_faces].astype(np.int64) * 64 + bands
+        hand_labels = _chart_labels(pos_id[hand_faces], mesh.uv[hand_faces], key)
     parts = [(hand_faces, hand_labels, mesh.uv[hand_faces], True)]
     auto_faces = np.flatnonzero(keep & ~has_uv)
     if len(auto_faces):
@@ -168,6 +175,33 @@ def _chart_labels(pos_id: np.ndarray, uv: np.ndarray, material: np.ndarray) -> n
     adj = coo_matrix((np.ones(int(ok.sum())), (fa[ok], fb[ok])), shape=(n, n))
     _, labels = connected_components(adj, directed=False)
     return labels.astype(np.int64)
+
+
+def _stretch_bands(labels: np.ndarray, area3: np.ndarray, area_uv: np.ndarray) -> np.ndarray | None:
+    """Octave bands of each face's linear stretch relative to its chart, for charts that need them.
+
+    Equal-area scaling fixes a chart's total area, but a UV map whose density varies a lot (a
+    head projected onto one disc) still starves its compressed region of pixels: surface there
+    is lost. Such charts are cut where the stretch crosses a power of two, so that every piece
+    can get its own equal-area scale and no region is sampled more than 2x coarser than another
+    of its piece. A chart counts as non-uniform when over `_NONUNIFORM` of its area is stretched
+    by more than 4x either way relative to the chart (milder variation costs less than the
+    seams that splitting adds). Returns (F,) int64 bands in [0, 64), or None when no chart needs it.
+    """
+    n = int(labels.max()) + 1 if len(labels) else 0
+    if n == 0:
+        return None
+    density = area3 / np.maximum(area_uv, 1e-300)  # 3D area per UV area, face by face
+    chart_density = np.bincount(labels, weights=area3, minlength=n) / np.maximum(
+        np.bincount(labels, weights=area_uv, minlength=n), 1e-300)
+    rel = np.log2(np.maximum(density / chart_density[labels], 1e-30)) / 2.0  # log2 linear stretch
+    off = np.abs(rel) > 2.0
+    chart_area = np.bincount(labels, weights=area3, minlength=n)
+    bad = np.bincount(labels, weights=area3 * off, minlength=n) > _NONUNIFORM * chart_area
+    if not bad.any():
+        return None
+    band = np.clip(np.floor(rel + 0.5), -31, 31).astype(np.int64) + 32
+    return np.where(bad[labels], band, 32)
 
 
 def _orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
