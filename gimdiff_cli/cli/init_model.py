@@ -1,0 +1,26 @@
+"""`gimdiff init-model`: a fresh, trainable bundle from a local Stable Diffusion folder."""
+
+from __future__ import annotations
+
+import click
+
+from gimdiff_cli.cli._output import message, written
+
+
+@click.command("init-model")
+@click.option("--base", "base", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A local diffusers-format Stable Diffusion folder (SD 1.x or 2.x).")
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="The bundle folder to write.")
+@click.option("--geometry-cross-attention", is_flag=True,
+              help="Keep text cross-attention in the geometry branch (the paper removes it).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the fresh geometry branch and VAE.")
+def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int) -> None:
+    """Pair the base's frozen UNet with a fresh geometry clone, a fresh geometry VAE and zero
+    exchange layers, ready for `gimdiff train`."""
+    from gimdiff_cli.models.init_model import init_model as build
+
+    path, warnings = build(base, output, geometry_cross_attention=geometry_cross_attention, seed=seed)
+    for w in warnings:
+        message(f"warning: {base}: {w}")
+    message(f"bundle written to {path} (untrained geometry branch: train it with `gimdiff train`)")
+    written([path])

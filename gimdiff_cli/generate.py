@@ -1,0 +1,87 @@
+"""Text -> geometry images: the generation pipeline, the same for every backend.
+
+prompt -> text context (uncond and cond) -> sampler over the guided model pair -> both latents
+-> VAE decoders -> mask threshold -> model space -> Cartesian positions -> GeometryImage, one per
+sample. Meshing and export happen in the caller (mesh/, exporters/).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from gimdiff_cli.gim import GeometryImage, from_model_space
+from gimdiff_cli.sampling import SAMPLERS, Schedule, guided
+
+MASK_THRESHOLD = 0.0  # the mask channel is trained towards +1 inside charts and -1 outside
+
+
+@dataclass
+class GenerateRequest:
+    prompt: str
+    negative: str = ""
+    num_samples: int = 1
+    seed: int = 0
+    steps: int | None = None
+    guidance: float | None = None
+    geometry_guidance: float | None = None
+    guidance_rescale: float | None = None
+    resolution: int | None = None
+    sampler: str | None = None
+
+
+@dataclass
+class GenerateResult:
+    gims: list[GeometryImage]
+    timings: dict = field(default_factory=dict)
+
+
+def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None] | None = None) -> GenerateResult:
+    """Sample `req.num_samples` GIMs in one batch from `backend` (runtime/__init__.py)."""
+    defaults = backend.settings.get("defaults", {})
+    steps = req.steps or defaults.get("steps", 25)
+    scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
+    rescale = req.guidance_rescale if req.guidance_rescale is not None else defaults.get("guidance_rescale", 0.7)
+    resolution = req.resolution or defaults.get("resolution", 768)
+    sampler = SAMPLERS[req.sampler or defaults.get("sampler", "dpmpp_2m")]
+    factor = backend.scale_factor
+    if resolution % factor:
+        raise ValueError(f"resolution {resolution} is not a multiple of the VAE factor {factor}")
+    timings = {}
+    t0 = time.perf_counter()
+    b = req.num_samples
+    context = (backend.encode_text([req.negative] * b), backend.encode_text([req.prompt] * b))
+    timings["text"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    schedule = Schedule.from_config(backend.scheduler_config)
+    timesteps = schedule.sampling_timesteps(steps)
+    channels = backend.albedo_channels + backend.geometry_channels
+    x = backend.initial_noise((b, channels, resolution // factor, resolution // factor), req.seed)
+    model = guided(backend.pair, uncond_cond=context, scale=scale, geometry_scale=req.geometry_guidance,
+                   rescale=rescale, split=backend.albedo_channels)
+    callback = (lambda i, t, x_, x0: progress(i + 1, len(timesteps))) if progress else None
+    x = sampler(model, x, schedule, timesteps, callback=callback)
+    timings["sampling"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    albedo, geometry = backend.decode(x)
+    timings["decode"] = time.perf_counter() - t0
+    azimuth = backend.settings.get("geometry", {}).get("azimuth", "cossin")
+    gims = [to_gim(albedo[k], geometry[k], azimuth, meta={"source": "gimdiff generate", "prompt": req.prompt,
+                                                           "negative": req.negative, "seed": req.seed, "sample": k,
+                                                           "steps": steps, "guidance": scale})
+            for k in range(b)]
+    return GenerateResult(gims=gims, timings=timings)
+
+
+def to_gim(albedo: np.ndarray, geometry: np.ndarray, azimuth: str, meta: dict) -> GeometryImage:
+    """Decoded images -> GIM. albedo: (H, W, 3) uint8; geometry: (H, W, C + 1) float32 model-space
+    positions and the mask channel last. Charts are the 4-connected components of the mask."""
+    mask = geometry[..., -1] > MASK_THRESHOLD
+    xyz = from_model_space(geometry[..., :-1], azimuth)
+    xyz[~mask] = 0.0
+    return GeometryImage.from_mask_components(xyz.astype(np.float32), mask, albedo, meta=meta)

@@ -1,0 +1,153 @@
+"""Bundles: a gimdiff model as a folder of components, in diffusers' spirit (docs/bundle.md).
+
+    BUNDLE/
+      gimdiff_bundle.json        the index: format version, backend, components, settings
+      pair/                      config.json + model.safetensors   (CollaborativeUNet: base, geometry, exchange)
+      albedo_vae/                config.json + model.safetensors   (the base's SD VAE)
+      geometry_vae/              config.json + model.safetensors   (positions + mask)
+      text_encoder/              config.json + model.safetensors   (CLIP text model)
+      tokenizer/                 vocab.json, merges.txt, tokenizer_config.json
+      scheduler/                 scheduler_config.json
+
+Loaded from a local path only, weights only from safetensors; a missing or mismatched file is
+rejected with its name and the mismatch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from gimdiff_cli import __version__
+from gimdiff_cli.errors import InputError
+
+INDEX = "gimdiff_bundle.json"
+FORMAT = "gimdiff-bundle"
+FORMAT_VERSION = 1
+COMPONENTS = ("pair", "albedo_vae", "geometry_vae", "text_encoder", "tokenizer", "scheduler")
+
+
+def read_index(path: str | os.PathLike) -> dict:
+    """The bundle's index (no torch needed), validated: format, version, components present."""
+    path = Path(path)
+    index_path = path / INDEX
+    if not path.is_dir():
+        raise InputError(f"{path}: not a folder (a gimdiff bundle is a folder with {INDEX})")
+    if not index_path.is_file():
+        raise InputError(f"{index_path}: missing (is {path} a gimdiff bundle?)")
+    try:
+        index = json.loads(index_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{index_path}: not valid JSON ({e})") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT:
+        raise InputError(f"{index_path}: not a gimdiff bundle index (format {index.get('format')!r})")
+    version = index.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise InputError(f"{index_path}: bundle format version {version!r} is newer than this gimdiff reads ({FORMAT_VERSION})")
+    for name, folder in index.get("components", {}).items():
+        if not (path / folder).is_dir():
+            raise InputError(f"{path / folder}: missing (component {name!r} of {index_path})")
+    return index
+
+
+@dataclass(eq=False)
+class TorchBundle:
+    """A loaded torch bundle: the modules and the index's settings."""
+
+    path: Path
+    index: dict
+    pair: object
+    albedo_vae: object
+    geometry_vae: object
+    text: object
+    scheduler_config: dict
+
+
+def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> TorchBundle:
+    """Load a torch bundle from a local folder onto `device` in `dtype` (default float32)."""
+    import torch
+    from diffusers import AutoencoderKL
+
+    from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.text import CLIPText
+    from gimdiff_cli.models.weights import load_weights, read_config
+
+    path = Path(path)
+    index = read_index(path)
+    if index.get("backend", "torch") != "torch":
+        raise InputError(f"{path / INDEX}: a {index.get('backend')} bundle, not a torch one")
+    comp = {name: path / index["components"][name] for name in COMPONENTS if name in index["components"]}
+    missing = [c for c in COMPONENTS if c not in comp]
+    if missing:
+        raise InputError(f"{path / INDEX}: components {', '.join(missing)} are not listed")
+    dtype = dtype or torch.float32
+    try:
+        pair = CollaborativeUNet.from_config(read_config(comp["pair"]))
+    except ValueError as e:
+        raise InputError(f"{comp['pair'] / 'config.json'}: {e}") from None
+    load_weights(pair, comp["pair"])
+    vaes = []
+    for name in ("albedo_vae", "geometry_vae"):
+        vae = AutoencoderKL.from_config(read_config(comp[name]))
+        load_weights(vae, comp[name])
+        vae = vae.to(device=device)
+        if dtype != torch.float32:  # (diffusers warns on any .to(dtype), even a no-op one)
+            vae = vae.to(dtype=dtype)
+        vaes.append(vae.eval().requires_grad_(False))
+    text = CLIPText.from_folders(comp["text_encoder"], comp["tokenizer"], device=device, dtype=dtype)
+    sched_path = comp["scheduler"] / "scheduler_config.json"
+    if not sched_path.is_file():
+        raise InputError(f"{sched_path}: missing")
+    return TorchBundle(path=path, index=index, pair=pair.to(device=device, dtype=dtype).eval(),
+                       albedo_vae=vaes[0], geometry_vae=vaes[1], text=text,
+                       scheduler_config=json.loads(sched_path.read_text()))
+
+
+def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text_model, tokenizer_dir: Path,
+                scheduler_config: dict, settings: dict) -> Path:
+    """Write a torch bundle to `path` atomically (a temporary folder renamed into place; an
+    existing bundle there is replaced only once the new one is complete)."""
+    from gimdiff_cli.models.weights import save_weights
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        def component(name: str, config: dict, module) -> None:
+            (tmp / name).mkdir()
+            (tmp / name / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
+            save_weights(module, tmp / name / "model.safetensors")
+
+        component("pair", pair.config, pair)
+        component("albedo_vae", _plain(albedo_vae.config), albedo_vae)
+        component("geometry_vae", _plain(geometry_vae.config), geometry_vae)
+        component("text_encoder", text_model.config.to_dict(), text_model)
+        (tmp / "tokenizer").mkdir()
+        for f in Path(tokenizer_dir).iterdir():
+            if f.is_file() and f.suffix in (".json", ".txt"):
+                shutil.copy2(f, tmp / "tokenizer" / f.name)
+        (tmp / "scheduler").mkdir()
+        (tmp / "scheduler" / "scheduler_config.json").write_text(json.dumps(scheduler_config, indent=2, sort_keys=True))
+        index = {"format": FORMAT, "format_version": FORMAT_VERSION, "backend": "torch",
+                 "created_by": f"gimdiff {__version__}", "components": {c: c for c in COMPONENTS}, **settings}
+        (tmp / INDEX).write_text(json.dumps(index, indent=2, sort_keys=True))
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _plain(config) -> dict:
+    """A diffusers FrozenDict as plain JSON (private keys such as _name_or_path dropped)."""
+    return json.loads(json.dumps({k: v for k, v in dict(config).items() if not k.startswith("_")}, default=list))

@@ -1,0 +1,89 @@
+"""`gimdiff init-model`: a new torch bundle from a local Stable Diffusion folder.
+
+The SD folder gives the frozen base UNet, its VAE (the albedo VAE), text encoder, tokenizer and
+scheduler; the geometry branch (an architectural clone) and the geometry VAE are fresh, randomly
+initialised (seeded), and the exchange layers are zero, ready for `gimdiff train`. Context width,
+heads, projection type and prediction type are read from the folder's configs, so SD 1.x- and
+SD 2.x-style folders both work; nothing is assumed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from gimdiff_cli.errors import InputError
+
+SD_COMPONENTS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
+
+
+def check_sd_folder(sd_dir: Path) -> dict:
+    """model_index.json and the five component folders, or InputError naming what is missing."""
+    sd_dir = Path(sd_dir)
+    index = sd_dir / "model_index.json"
+    if not index.is_file():
+        raise InputError(f"{index}: missing (want a diffusers-format Stable Diffusion folder)")
+    for name in SD_COMPONENTS:
+        if not (sd_dir / name).is_dir():
+            raise InputError(f"{sd_dir / name}: missing (a Stable Diffusion folder has {', '.join(SD_COMPONENTS)})")
+    sched = sd_dir / "scheduler" / "scheduler_config.json"
+    if not sched.is_file():
+        raise InputError(f"{sched}: missing")
+    return json.loads(sched.read_text())
+
+
+def scheduler_warnings(config: dict) -> list[str]:
+    """GIMDiffusion's recipe: zero terminal SNR, v-prediction, trailing timesteps (method notes 3)."""
+    out = []
+    if config.get("prediction_type", "epsilon") != "v_prediction":
+        out.append(f"the base predicts {config.get('prediction_type', 'epsilon')!r}, not v: zero terminal SNR "
+                   "needs v-prediction, so sampling uses the base's own (non-zero-SNR) schedule")
+    elif not config.get("rescale_betas_zero_snr", False):
+        out.append("the base's scheduler is not zero terminal SNR (rescale_betas_zero_snr is off): "
+                   "the paper's base is a zero-SNR fine-tune; results may be greyer")
+    return out
+
+
+def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_channels: int = 4,
+               geometry_cross_attention: bool = False, seed: int = 0) -> tuple[Path, list[str]]:
+    """Build and save the bundle; returns (bundle path, warnings)."""
+    import torch
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    from gimdiff_cli.models.bundle import save_bundle
+    from gimdiff_cli.models.geometry_vae import make_geometry_vae, vae_scale_factor
+    from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.weights import load_weights, read_config
+
+    sd_dir = Path(sd_dir)
+    sched = check_sd_folder(sd_dir)
+    base = UNet2DConditionModel.from_config(read_config(sd_dir / "unet"))
+    load_weights(base, sd_dir / "unet")
+    albedo_vae = AutoencoderKL.from_config(read_config(sd_dir / "vae"))
+    load_weights(albedo_vae, sd_dir / "vae")
+    text_config = {k: v for k, v in read_config(sd_dir / "text_encoder").items() if not k.startswith("_")}
+    text = CLIPTextModel(CLIPTextConfig(**text_config))
+    load_weights(text, sd_dir / "text_encoder")
+    for name in ("vocab.json", "merges.txt"):
+        if not (sd_dir / "tokenizer" / name).is_file():
+            raise InputError(f"{sd_dir / 'tokenizer' / name}: missing")
+    torch.manual_seed(seed)  # the fresh geometry branch and VAE are reproducible
+    pair = CollaborativeUNet.from_base(base, geometry_channels=latent_channels,
+                                       geometry_cross_attention=geometry_cross_attention)
+    geometry_vae = make_geometry_vae(dict(albedo_vae.config), geometry_channels=position_channels,
+                                     latent_channels=latent_channels)
+    factor = vae_scale_factor(albedo_vae.config)
+    sample = int(base.config.sample_size)
+    settings = {
+        "source": {"base": str(sd_dir)},
+        "geometry": {"azimuth": "cossin", "position_channels": position_channels},
+        "latents": {"albedo_channels": int(base.config.in_channels), "geometry_channels": latent_channels,
+                    "vae_scale_factor": factor},
+        "defaults": {"resolution": sample * factor, "steps": 25, "guidance": 7.5, "guidance_rescale": 0.7,
+                     "sampler": "dpmpp_2m"},
+        "trained": False,
+    }
+    path = save_bundle(out, pair=pair, albedo_vae=albedo_vae, geometry_vae=geometry_vae, text_model=text,
+                       tokenizer_dir=sd_dir / "tokenizer", scheduler_config=sched, settings=settings)
+    return path, scheduler_warnings(sched)

@@ -1,0 +1,83 @@
+"""The torch backend: a torch bundle (models/bundle.py) on CPU, CUDA or MPS."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gimdiff_cli.errors import InputError
+
+DTYPES = {"float32": torch.float32, "fp32": torch.float32, "float16": torch.float16, "fp16": torch.float16,
+          "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}
+
+
+def pick_device(device: str) -> str:
+    if device == "auto":
+        if torch.cuda.is_available():
+            return "cuda"
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return "mps"
+        return "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda: no CUDA device is available")
+    if device == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise InputError("--device mps: no MPS device is available")
+    return device
+
+
+def pick_dtype(dtype: str, device: str) -> torch.dtype:
+    if dtype == "auto":  # half precision where it is fast; CPU stays in float32 (bf16 was slower here)
+        return torch.bfloat16 if device == "cuda" else torch.float32
+    if dtype not in DTYPES:
+        raise InputError(f"--dtype {dtype}: want one of auto, {', '.join(sorted(DTYPES))}")
+    return DTYPES[dtype]
+
+
+class TorchBackend:
+    def __init__(self, bundle, device: str, dtype: torch.dtype) -> None:
+        self.bundle = bundle
+        self.device, self.dtype = device, dtype
+        self.settings = bundle.index
+        self.scheduler_config = bundle.scheduler_config
+        latents = self.settings["latents"]
+        self.albedo_channels = int(latents["albedo_channels"])
+        self.geometry_channels = int(latents["geometry_channels"])
+        self.scale_factor = int(latents["vae_scale_factor"])
+
+    @classmethod
+    def open(cls, path: Path, device: str = "auto", dtype: str = "auto") -> "TorchBackend":
+        from gimdiff_cli.models.bundle import load_bundle
+
+        dev = pick_device(device)
+        dt = pick_dtype(dtype, dev)
+        return cls(load_bundle(path, device=dev, dtype=dt), dev, dt)
+
+    @torch.no_grad()
+    def encode_text(self, prompts: list[str]) -> torch.Tensor:
+        return self.bundle.text.encode(prompts).to(self.dtype)
+
+    def initial_noise(self, shape: tuple[int, ...], seed: int) -> torch.Tensor:
+        # Drawn on the CPU from a seeded generator, so a seed gives the same start on every device.
+        g = torch.Generator("cpu").manual_seed(int(seed))
+        return torch.randn(shape, generator=g, dtype=torch.float32).to(self.device, self.dtype)
+
+    @torch.no_grad()
+    def pair(self, x: torch.Tensor, t: int, context: torch.Tensor) -> torch.Tensor:
+        a, g = x[:, : self.albedo_channels], x[:, self.albedo_channels:]
+        timestep = torch.full((x.shape[0],), int(t), device=self.device, dtype=torch.long)
+        pa, pg = self.bundle.pair(a, g, timestep, context)
+        return torch.cat([pa, pg], dim=1)
+
+    @torch.no_grad()
+    def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        a, g = x[:, : self.albedo_channels], x[:, self.albedo_channels:]
+        out = []
+        for vae, latent in ((self.bundle.albedo_vae, a), (self.bundle.geometry_vae, g)):
+            scale = float(vae.config.scaling_factor)
+            shift = vae.config.get("shift_factor", None) or 0.0
+            image = vae.decode(latent / scale + shift).sample
+            out.append(image.float().permute(0, 2, 3, 1).cpu().numpy())
+        albedo = np.clip((out[0] + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
+        return albedo, out[1].astype(np.float32)
