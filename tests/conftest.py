@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
+# Tiny models run fastest on one thread, and OpenMP's spinning threads slow everything down badly
+# when the machine is oversubscribed (parallel pytest, CLI subprocesses). Set before torch loads;
+# subprocesses inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import json
 import shutil
 import subprocess

@@ -1,0 +1,133 @@
+"""Bundles, init-model and generation with tiny random SD-shaped models (no downloads)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import REPO
+from tiny_sd import write_tiny_sd
+from gimdiff_cli.errors import InputError
+from gimdiff_cli.generate import GenerateRequest, generate
+from gimdiff_cli.gim import load_gim
+from gimdiff_cli.models.bundle import load_bundle, read_index
+from gimdiff_cli.models.init_model import init_model
+from gimdiff_cli.runtime import open_backend
+
+
+@pytest.fixture(scope="module", params=["sd15", "sd21"])
+def bundle(request, tmp_path_factory):
+    root = tmp_path_factory.mktemp(request.param)
+    sd = write_tiny_sd(root / "sd", request.param)
+    path, warnings = init_model(sd, root / "bundle")
+    return {"sd": sd, "path": path, "warnings": warnings, "style": request.param}
+
+
+def test_init_model_reads_the_base_and_keeps_its_weights(bundle):
+    from diffusers import UNet2DConditionModel
+
+    index = read_index(bundle["path"])
+    assert index["backend"] == "torch" and index["latents"]["vae_scale_factor"] == 2
+    b = load_bundle(bundle["path"])
+    ref = UNet2DConditionModel.from_pretrained(bundle["sd"] / "unet").eval()
+    ctx_dim = 32 if bundle["style"] == "sd15" else 48
+    x, g = torch.randn(1, 4, 8, 8), torch.randn(1, 4, 8, 8)
+    ctx = torch.randn(1, 77, ctx_dim)
+    with torch.no_grad():
+        pa, pg = b.pair(x, g, torch.tensor([500]), ctx)
+        want = ref(x, 500, ctx).sample
+    assert torch.allclose(pa, want, atol=1e-5), "the base is the SD folder's UNet, exchange at zero"
+    assert pg.shape == g.shape
+    assert all(not p.requires_grad for p in b.pair.base.parameters())
+    if bundle["style"] == "sd15":
+        assert any("predicts 'epsilon'" in w for w in bundle["warnings"])
+    else:
+        assert bundle["warnings"] == []
+
+
+def test_generation_is_reproducible_and_seed_dependent(bundle):
+    backend = open_backend(bundle["path"])
+    req = dict(prompt="a red mushroom", steps=2, resolution=16)
+    a = generate(backend, GenerateRequest(seed=1, **req)).gims[0]
+    b = generate(backend, GenerateRequest(seed=1, **req)).gims[0]
+    c = generate(backend, GenerateRequest(seed=2, **req)).gims[0]
+    d = generate(backend, GenerateRequest(seed=1, **{**req, "prompt": "a blue chair"})).gims[0]
+    assert np.array_equal(a.albedo, b.albedo) and np.array_equal(a.xyz, b.xyz) and np.array_equal(a.mask, b.mask)
+    assert not np.array_equal(a.albedo, c.albedo)
+    assert not np.array_equal(a.albedo, d.albedo)
+    assert a.resolution == (16, 16) and a.meta["prompt"] == "a red mushroom"
+
+
+def _force_mask(bundle_path, sign: float):
+    """Make the geometry decoder's mask channel constant: +1 everywhere or -1 everywhere."""
+    from safetensors.torch import load_file, save_file
+
+    f = bundle_path / "geometry_vae" / "model.safetensors"
+    state = load_file(str(f))
+    state["decoder.conv_out.weight"][-1] = 0
+    state["decoder.conv_out.bias"][-1] = 100.0 * sign
+    save_file(state, str(f))
+
+
+def cli(*args, env=None):
+    e = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+    return subprocess.run([sys.executable, "-m", "gimdiff_cli", *map(str, args)], capture_output=True,
+                          text=True, env=e, timeout=600)
+
+
+def test_generate_command_writes_meshes_gims_and_previews(tmp_path, gltf_validate):
+    sd = write_tiny_sd(tmp_path / "sd", "sd21")
+    path, _ = init_model(sd, tmp_path / "bundle")
+    _force_mask(path, +1.0)
+    out = cli("generate", "a red mushroom", "-o", tmp_path / "m.glb", "--steps", "2", "--resolution", "16",
+              "--num-samples", "2", "--save-gim", tmp_path / "m.npz", "--preview", tmp_path / "m.png",
+              env={"GIMDIFF_MODEL": str(path)})
+    assert out.returncode == 0, out.stderr
+    names = sorted(os.path.basename(p) for p in out.stdout.splitlines())
+    assert names == ["m_000.glb", "m_000.npz", "m_000.png", "m_001.glb", "m_001.npz", "m_001.png"]
+    gim = load_gim(tmp_path / "m_000.npz")
+    assert gim.mask.all() and len(gim.chart_ids) == 1
+    for report in gltf_validate(tmp_path / "m_000.glb", tmp_path / "m_001.glb"):
+        assert report["errors"] == 0, report
+
+
+def test_empty_surface_still_saves_the_gim_and_fails(tmp_path):
+    sd = write_tiny_sd(tmp_path / "sd", "sd21")
+    path, _ = init_model(sd, tmp_path / "bundle")
+    _force_mask(path, -1.0)
+    out = cli("generate", "x", "--model", path, "-o", tmp_path / "m.glb", "--steps", "1", "--resolution", "16",
+              "--save-gim", tmp_path / "m.npz")
+    assert out.returncode == 1 and "no surface survived" in out.stderr and "Traceback" not in out.stderr
+    assert load_gim(tmp_path / "m.npz").valid_pixels == 0
+    assert not (tmp_path / "m.glb").exists()
+
+
+def test_generate_without_a_model_is_a_usage_error(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "GIMDIFF_MODEL"}
+    out = subprocess.run([sys.executable, "-m", "gimdiff_cli", "generate", "x", "-o", str(tmp_path / "m.glb")],
+                         capture_output=True, text=True, env={**env, "PYTHONPATH": str(REPO)}, timeout=120)
+    assert out.returncode == 2 and "no model" in out.stderr
+
+
+def test_bundle_problems_are_named(tmp_path):
+    sd = write_tiny_sd(tmp_path / "sd", "sd15")
+    path, _ = init_model(sd, tmp_path / "bundle")
+    (path / "albedo_vae" / "model.safetensors").unlink()
+    with pytest.raises(InputError, match="albedo_vae/model.safetensors: missing"):
+        load_bundle(path)
+    path, _ = init_model(sd, tmp_path / "bundle2")
+    config = json.loads((path / "geometry_vae" / "config.json").read_text())
+    config["latent_channels"] = 8
+    (path / "geometry_vae" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(InputError, match=r"geometry_vae/model.safetensors: .* has shape"):
+        load_bundle(path)
+    with pytest.raises(InputError, match="gimdiff_bundle.json: missing"):
+        read_index(sd)
+    # A base folder with only pickled weights is refused, never unpickled.
+    (sd / "unet" / "diffusion_pytorch_model.safetensors").rename(sd / "unet" / "diffusion_pytorch_model.bin")
+    with pytest.raises(InputError, match="only pickle weights"):
+        init_model(sd, tmp_path / "bundle3")
