@@ -1,0 +1,317 @@
+"""Collaborative Control as GIMDiffusion uses it: a frozen text-to-image UNet and a geometry clone.
+
+Implements the model of GIMDiffusion section 3.2 (Boss et al., "Collaborative Control"): a frozen,
+pretrained SD 1.x/2.x UNet (the *base*, albedo latents) and an architectural clone trained from
+scratch (the *geometry* branch, geometry-VAE latents), run in lock step and joined at every
+BasicTransformerBlock by a zero-initialised, bidirectional, per-token linear exchange placed right
+after self-attention (method notes, section 1):
+
+    h_b' = h_b + W_gb([h_b; h_g])        h_g' = h_g + W_bg([h_b; h_g])     (both from the old values)
+
+| tensor                  | shape                          | meaning                                  |
+|-------------------------|--------------------------------|------------------------------------------|
+| `sample_albedo`         | (B, base in_channels, h, w)    | noisy SD-VAE latents of the albedo atlas |
+| `sample_geometry`       | (B, geometry_channels, h, w)   | noisy geometry-VAE latents (same h, w)   |
+| `timestep`              | scalar or (B,)                 | shared by both branches                  |
+| `encoder_hidden_states` | (B, tokens, cross_attention_dim) | text context; reaches the base only    |
+| `added_cond_kwargs`     | {"image_embeds": [(B, n, d)]}  | IP-Adapter image embeds (base only)      |
+
+With zero exchange weights (the initial state) the base output equals `base(...).sample` exactly and
+the geometry output depends on the geometry input alone.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from gimdiff_cli.models import lockstep
+
+__all__ = ["CollaborativeUNet", "CommunicationLayer", "attach_ip_adapter"]
+
+CONFIG_FORMAT = "gimdiff.collaborative_unet/1"
+
+
+class CommunicationLayer(nn.Module):
+    """One bidirectional exchange: two per-token Linear(2C -> C) on [h_base; h_geometry], zero-init."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.geometry_to_base = nn.Linear(2 * dim, dim)  # W_gb
+        self.base_to_geometry = nn.Linear(2 * dim, dim)  # W_bg
+        for layer in (self.geometry_to_base, self.base_to_geometry):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, h_base: torch.Tensor, h_geometry: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, C), (B, N, C) -> both updated; computed in the layers' dtype, returned in each input's."""
+        both = torch.cat([h_base, h_geometry], dim=-1).to(self.geometry_to_base.weight.dtype)
+        return (
+            h_base + self.geometry_to_base(both).to(h_base.dtype),
+            h_geometry + self.base_to_geometry(both).to(h_geometry.dtype),
+        )
+
+
+def _plain(config: Any) -> dict:
+    """A diffusers FrozenDict as a JSON-ready dict (tuples become lists)."""
+    return json.loads(json.dumps(dict(config)))
+
+
+def geometry_config_from_base(base_config: Any, geometry_channels: int) -> dict:
+    """The geometry clone's UNet config: the base's, with geometry-latent in/out channels."""
+    cfg = {k: v for k, v in _plain(base_config).items() if not k.startswith("_")}
+    cfg.update(in_channels=geometry_channels, out_channels=geometry_channels, encoder_hid_dim=None,
+               encoder_hid_dim_type=None)
+    return cfg
+
+
+def _strip_cross_attention(unet: nn.Module) -> None:
+    """Remove attn2/norm2 from every BasicTransformerBlock: text then reaches geometry via the base only."""
+    for blk in lockstep.transformer_blocks(unet):
+        blk.attn2 = None
+        blk.norm2 = None
+
+
+class CollaborativeUNet(nn.Module):
+    """The GIMDiffusion model pair: frozen `base` UNet + trainable `geometry` clone + `communication`.
+
+    Build it with `from_base(base_unet, geometry_channels)` (fresh geometry branch) or
+    `from_config(pair.config)` (architecture only; load a state dict afterwards). Only
+    `trainable_parameters()` (geometry + communication) should go to the optimiser; the base stays
+    frozen and in eval mode, also under `train()`.
+    """
+
+    def __init__(
+        self,
+        base: nn.Module,
+        geometry_channels: int = 4,
+        geometry_cross_attention: bool = False,
+        geometry_config: dict | None = None,
+        gradient_checkpointing: bool = False,
+    ):
+        super().__init__()
+        from diffusers import UNet2DConditionModel
+
+        lockstep.check_supported(base, "base")
+        if geometry_config is None:
+            geometry_config = geometry_config_from_base(base.config, geometry_channels)
+        elif geometry_config.get("in_channels") != geometry_channels:
+            raise ValueError(
+                f"geometry config has in_channels={geometry_config.get('in_channels')!r}, "
+                f"want geometry_channels={geometry_channels}"
+            )
+        geometry = UNet2DConditionModel.from_config(geometry_config)
+        lockstep.check_supported(geometry, "geometry")
+        if not geometry_cross_attention:
+            _strip_cross_attention(geometry)
+        if lockstep.structure(base) != lockstep.structure(geometry):
+            raise ValueError("geometry config does not pair with the base: block types, widths or layer counts differ")
+
+        self.base = base.requires_grad_(False).eval()
+        self.geometry = geometry
+        self.communication = nn.ModuleList(CommunicationLayer(blk.dim) for blk in lockstep.transformer_blocks(base))
+        self.geometry_channels = int(geometry_channels)
+        self.geometry_cross_attention = bool(geometry_cross_attention)
+        self.gradient_checkpointing = bool(gradient_checkpointing)
+        # New modules follow the base's device; their dtype stays float32 (trainable). `.to()` moves all.
+        device = next(base.parameters()).device
+        self.geometry.to(device)
+        self.communication.to(device)
+
+    # -- construction and description ---------------------------------------------------------
+
+    @classmethod
+    def from_base(
+        cls, base_unet: nn.Module, geometry_channels: int, geometry_cross_attention: bool = False, **kwargs
+    ) -> "CollaborativeUNet":
+        """Pair a pretrained base UNet with a freshly initialised geometry clone (zero exchange)."""
+        return cls(base_unet, geometry_channels, geometry_cross_attention, **kwargs)
+
+    @classmethod
+    def from_config(cls, config: dict, **kwargs) -> "CollaborativeUNet":
+        """Rebuild the architecture from `pair.config` (weights random: load a state dict next)."""
+        from diffusers import UNet2DConditionModel
+
+        required = {"format", "base", "geometry", "geometry_channels", "geometry_cross_attention"}
+        unknown = set(config) - required - {"num_communication_layers"}
+        missing = required - set(config)
+        if config.get("format") != CONFIG_FORMAT or unknown or missing:
+            raise ValueError(
+                f"not a CollaborativeUNet config: format={config.get('format')!r} (want {CONFIG_FORMAT!r}), "
+                f"unknown keys {sorted(unknown)}, missing keys {sorted(missing)}"
+            )
+        pair = cls(
+            UNet2DConditionModel.from_config(config["base"]),
+            geometry_channels=config["geometry_channels"],
+            geometry_cross_attention=config["geometry_cross_attention"],
+            geometry_config=config["geometry"],
+            **kwargs,
+        )
+        if len(pair.communication) != config.get("num_communication_layers", len(pair.communication)):
+            raise ValueError(
+                f"config says {config['num_communication_layers']} communication layers, "
+                f"the architecture has {len(pair.communication)}"
+            )
+        return pair
+
+    @property
+    def config(self) -> dict:
+        """JSON-ready description: enough for `from_config` to rebuild the same architecture."""
+        base = _plain(self.base.config)
+        if base.get("encoder_hid_dim_type") == "ip_image_proj":  # an attached IP-Adapter is not architecture
+            base["encoder_hid_dim_type"] = None
+        return {
+            "format": CONFIG_FORMAT,
+            "base": base,
+            "geometry": _plain(self.geometry.config),
+            "geometry_channels": self.geometry_channels,
+            "geometry_cross_attention": self.geometry_cross_attention,
+            "num_communication_layers": len(self.communication),
+        }
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """The parameters training updates: the geometry branch and the communication layers."""
+        return list(self.geometry.parameters()) + list(self.communication.parameters())
+
+    def train(self, mode: bool = True) -> "CollaborativeUNet":
+        """Set train/eval mode; the frozen base always stays in eval mode."""
+        super().train(mode)
+        self.base.eval()
+        return self
+
+    def enable_gradient_checkpointing(self, enabled: bool = True) -> None:
+        """Recompute each paired resnet / transformer block in backward instead of storing activations."""
+        self.gradient_checkpointing = enabled
+
+    # -- forward --------------------------------------------------------------------------------
+
+    def _run(self, fn, *args):
+        if self.gradient_checkpointing and torch.is_grad_enabled():
+            return checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
+    @staticmethod
+    def _time_embedding(unet: nn.Module, sample: torch.Tensor, timestep: Any) -> torch.Tensor:
+        """UNet2DConditionModel.forward step 1 for configs without class/addition embeddings."""
+        emb = unet.time_embedding(unet.get_time_embed(sample=sample, timestep=timestep), None)
+        return unet.time_embed_act(emb) if unet.time_embed_act is not None else emb
+
+    @staticmethod
+    def _post_process(unet: nn.Module, h: torch.Tensor) -> torch.Tensor:
+        if unet.conv_norm_out is not None:
+            h = unet.conv_act(unet.conv_norm_out(h))
+        return unet.conv_out(h)
+
+    def _check_inputs(self, sample_albedo: torch.Tensor, sample_geometry: torch.Tensor) -> None:
+        want_b, want_g = self.base.config.in_channels, self.geometry.config.in_channels
+        if sample_albedo.ndim != 4 or sample_albedo.shape[1] != want_b:
+            raise ValueError(f"sample_albedo has shape {tuple(sample_albedo.shape)}, want (B, {want_b}, H, W)")
+        if sample_geometry.ndim != 4 or sample_geometry.shape[1] != want_g:
+            raise ValueError(f"sample_geometry has shape {tuple(sample_geometry.shape)}, want (B, {want_g}, H, W)")
+        if sample_albedo.shape[0] != sample_geometry.shape[0] or sample_albedo.shape[2:] != sample_geometry.shape[2:]:
+            raise ValueError(
+                f"sample_albedo {tuple(sample_albedo.shape)} and sample_geometry {tuple(sample_geometry.shape)} "
+                "must share batch size and (H, W): the two latents are pixel-aligned"
+            )
+
+    def forward(
+        self,
+        sample_albedo: torch.Tensor,
+        sample_geometry: torch.Tensor,
+        timestep: torch.Tensor | float | int,
+        encoder_hidden_states: torch.Tensor,
+        added_cond_kwargs: dict[str, Any] | None = None,
+        cross_attention_kwargs: dict[str, Any] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One lock-step step of both UNets -> (pred_albedo, pred_geometry), each in its input's shape.
+
+        Mirrors UNet2DConditionModel.forward (diffusers 0.43) for SD 1.x/2.x configs, per branch;
+        `added_cond_kwargs["image_embeds"]` feeds the base's IP-Adapter processors only.
+        """
+        self._check_inputs(sample_albedo, sample_geometry)
+        kwargs = dict(cross_attention_kwargs or {})
+        if "gligen" in kwargs:
+            raise ValueError("cross_attention_kwargs['gligen'] is not supported by CollaborativeUNet")
+        base, geo = self.base, self.geometry
+
+        # By default sizes are multiples of 2**num_upsamplers; otherwise each upsampler is told its size.
+        factor = 2**base.num_upsamplers
+        forward_upsample_size = any(dim % factor != 0 for dim in sample_albedo.shape[-2:])
+        upsample_size = None
+
+        if base.config.center_input_sample:
+            sample_albedo = 2 * sample_albedo - 1.0
+        if geo.config.center_input_sample:
+            sample_geometry = 2 * sample_geometry - 1.0
+
+        # 1. time (shared timestep, own embedding per branch); 1.5 contexts
+        step = lockstep.Step(
+            emb_b=self._time_embedding(base, sample_albedo, timestep),
+            emb_g=self._time_embedding(geo, sample_geometry, timestep),
+            # (text, [image_embeds]) when an IP-Adapter is attached, exactly as the base would build it
+            ctx_b=base.process_encoder_hidden_states(encoder_hidden_states, added_cond_kwargs or {}),
+            ctx_g=encoder_hidden_states if self.geometry_cross_attention else None,
+            kwargs=kwargs,
+            comms=iter(self.communication),
+            run=self._run,
+        )
+
+        # 2. pre-process; the skip connections start with conv_in's output
+        hb, hg = base.conv_in(sample_albedo), geo.conv_in(sample_geometry)
+        res_b, res_g = (hb,), (hg,)
+
+        # 3. down
+        for blk_b, blk_g in zip(base.down_blocks, geo.down_blocks):
+            hb, hg, rb, rg = lockstep.paired_down(blk_b, blk_g, hb, hg, step)
+            res_b, res_g = res_b + rb, res_g + rg
+
+        # 4. mid
+        if base.mid_block is not None:
+            hb, hg = lockstep.paired_mid(base.mid_block, geo.mid_block, hb, hg, step)
+
+        # 5. up: each block pops len(resnets) skip connections
+        for i, (blk_b, blk_g) in enumerate(zip(base.up_blocks, geo.up_blocks)):
+            n = len(blk_b.resnets)
+            skips_b, res_b = res_b[-n:], res_b[:-n]
+            skips_g, res_g = res_g[-n:], res_g[:-n]
+            if i < len(base.up_blocks) - 1 and forward_upsample_size:
+                upsample_size = res_b[-1].shape[2:]
+            hb, hg = lockstep.paired_up(blk_b, blk_g, hb, hg, skips_b, skips_g, upsample_size, step)
+
+        if next(step.comms, None) is not None:
+            raise RuntimeError("internal error: not every communication layer was used")
+
+        # 6. post-process
+        return self._post_process(base, hb), self._post_process(geo, hg)
+
+
+def attach_ip_adapter(pair: CollaborativeUNet, state_dict: dict | list[dict], scale: float = 1.0) -> None:
+    """Load diffusers-format IP-Adapter weights ({"image_proj": ..., "ip_adapter": ...}) into the base only.
+
+    Uses the base's own `UNet2DConditionLoadersMixin._load_ip_adapter_weights`, which swaps the base's
+    cross-attention processors for IP-Adapter ones and installs the image projection as
+    `encoder_hid_proj`; the forward then passes `added_cond_kwargs={"image_embeds": [...]}` through
+    `process_encoder_hidden_states`, as UNet2DConditionModel.forward does. The geometry branch (no
+    cross-attention by default) is untouched. The adapter weights are frozen like the rest of the base.
+    """
+    dicts = state_dict if isinstance(state_dict, list) else [state_dict]
+    for i, sd in enumerate(dicts):
+        if not isinstance(sd, dict) or not {"image_proj", "ip_adapter"} <= set(sd):
+            keys = sorted(sd) if isinstance(sd, dict) else type(sd).__name__
+            raise ValueError(f"IP-Adapter state dict {i}: want keys 'image_proj' and 'ip_adapter', got {keys}")
+    from diffusers.utils import logging as diffusers_logging
+
+    verbosity = diffusers_logging.get_verbosity()
+    diffusers_logging.set_verbosity_error()  # the loader warns about its own dtype cast to the same dtype
+    try:
+        pair.base._load_ip_adapter_weights(dicts, low_cpu_mem_usage=False)
+    finally:
+        diffusers_logging.set_verbosity(verbosity)
+    pair.base.requires_grad_(False).eval()
+    for proc in pair.base.attn_processors.values():
+        if hasattr(proc, "to_k_ip"):
+            proc.scale = [float(scale)] * len(dicts)
