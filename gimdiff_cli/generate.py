@@ -31,6 +31,7 @@ class GenerateRequest:
     guidance_rescale: float | None = None
     resolution: int | None = None
     sampler: str | None = None
+    style: object = None  # (1, 1, D) IP-Adapter image embeddings from backend.attach_style, or None
 
 
 @dataclass
@@ -54,6 +55,9 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     t0 = time.perf_counter()
     b = req.num_samples
     context = (backend.encode_text([req.negative] * b), backend.encode_text([req.prompt] * b))
+    if req.style is not None:  # the unconditional half sees no image, as diffusers' IP-Adapter pipelines do
+        image = req.style.repeat(b, 1, 1)
+        context = ((context[0], image * 0), (context[1], image))
     timings["text"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

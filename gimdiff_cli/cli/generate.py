@@ -41,8 +41,13 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
               help="Also write a PNG: albedo | positions | charts.")
 @click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart.")
+@click.option("--ip-adapter", type=click.Path(exists=True, dir_okay=False),
+              help="A local diffusers-format IP-Adapter .safetensors for the base (image_encoder/ beside it).")
+@click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
+@click.option("--ip-scale", default=1.0, show_default=True, type=float, help="IP-Adapter strength.")
 def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, guidance_rescale, negative,
-             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, merge_parts) -> None:
+             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, merge_parts,
+             ip_adapter, style_image, ip_scale) -> None:
     """Generate a textured 3D object from PROMPT."""
     from exporters import atomic_write_bytes, export_mesh
     from exporters.png import png_bytes
@@ -55,12 +60,15 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
 
     if model is None:
         raise click.UsageError("no model: pass --model BUNDLE or set GIMDIFF_MODEL")
+    if bool(ip_adapter) != bool(style_image):
+        raise click.UsageError("--ip-adapter and --style-image go together")
     start = time.perf_counter()
     engine = open_backend(model, backend=backend, device=device, dtype=dtype)
     message(f"model {model} on {getattr(engine, 'device', backend)} ({time.perf_counter() - start:.1f} s)")
+    style = engine.attach_style(Path(ip_adapter), Path(style_image), ip_scale) if ip_adapter else None
     req = GenerateRequest(prompt=prompt, negative=negative, num_samples=num_samples, seed=seed, steps=steps,
                           guidance=guidance, geometry_guidance=geometry_guidance, guidance_rescale=guidance_rescale,
-                          resolution=resolution, sampler=sampler)
+                          resolution=resolution, sampler=sampler, style=style)
     with click.progressbar(length=steps or engine.settings.get("defaults", {}).get("steps", 25),
                            label="gimdiff: sampling", file=click.get_text_stream("stderr")) as bar:
         result = run(engine, req, progress=lambda i, n: bar.update(1))

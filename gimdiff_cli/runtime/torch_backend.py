@@ -63,11 +63,31 @@ class TorchBackend:
         g = torch.Generator("cpu").manual_seed(int(seed))
         return torch.randn(shape, generator=g, dtype=torch.float32).to(self.device, self.dtype)
 
+    def attach_style(self, ip_adapter: Path, style_image: Path, scale: float = 1.0,
+                     image_encoder: Path | None = None) -> torch.Tensor:
+        """Attach an IP-Adapter to the base and embed the style image -> (1, 1, D) embeddings."""
+        from gimdiff_cli.models.ip_adapter import ImageEncoder, find_image_encoder, read_ip_adapter
+        from gimdiff_cli.models.pair import attach_ip_adapter
+
+        state = read_ip_adapter(ip_adapter)
+        encoder = ImageEncoder(find_image_encoder(ip_adapter, image_encoder), self.device, self.dtype)
+        try:
+            attach_ip_adapter(self.bundle.pair, state, scale=scale)
+        except (ValueError, RuntimeError, KeyError) as e:
+            raise InputError(f"{ip_adapter}: does not fit this model's base UNet ({e})") from None
+        self.bundle.pair.to(device=self.device, dtype=self.dtype)
+        return encoder.embed(style_image).to(self.dtype)
+
     @torch.no_grad()
-    def pair(self, x: torch.Tensor, t: int, context: torch.Tensor) -> torch.Tensor:
+    def pair(self, x: torch.Tensor, t: int, context) -> torch.Tensor:
+        """context: text embeddings (B, L, D), or (text, image_embeds) with an IP-Adapter attached."""
         a, g = x[:, : self.albedo_channels], x[:, self.albedo_channels:]
         timestep = torch.full((x.shape[0],), int(t), device=self.device, dtype=torch.long)
-        pa, pg = self.bundle.pair(a, g, timestep, context)
+        if isinstance(context, tuple):
+            text, image = context
+            pa, pg = self.bundle.pair(a, g, timestep, text, added_cond_kwargs={"image_embeds": [image]})
+        else:
+            pa, pg = self.bundle.pair(a, g, timestep, context)
         return torch.cat([pa, pg], dim=1)
 
     @torch.no_grad()
