@@ -1,4 +1,4 @@
-"""Pictures of a GIM: albedo | positions | charts side by side, for a quick look (numpy only)."""
+"""Pictures of a GIM: the figure row (albedo | textured | clay renders) and the raw channels."""
 
 from __future__ import annotations
 
@@ -24,3 +24,17 @@ def gim_panels(gim: GeometryImage) -> np.ndarray:
     charts = np.where(gim.mask[..., None], colour, BACKGROUND)
     pad = np.full((h, 4, 3), 255, np.uint8)
     return np.concatenate([albedo, pad, pos, pad, charts], axis=1)
+
+
+def gim_figure(gim: GeometryImage, size: int = 384, explode: float = 0.0) -> np.ndarray:
+    """The paper's figure row for a GIM: its albedo atlas | textured render | clay render, and an
+    exploded view of the parts when `explode` > 0. A GIM with no surface shows the atlas alone."""
+    from gimdiff_cli.mesh import extract_mesh
+    from gimdiff_cli.render import figure_row, soup_from_mesh_parts
+
+    mesh = extract_mesh(gim)
+    if not mesh.parts:
+        from PIL import Image
+
+        return np.asarray(Image.fromarray(gim.albedo).resize((size, size), Image.NEAREST))
+    return figure_row(gim.albedo, soup_from_mesh_parts(mesh), size, explode=explode)

@@ -17,10 +17,12 @@ from gimdiff_cli import __version__
 # name -> "module:attribute"; one module per command.
 COMMANDS = {
     "convert": "gimdiff_cli.cli.convert:convert",
+    "export": "gimdiff_cli.cli.export:export",
     "extract": "gimdiff_cli.cli.extract:extract",
     "generate": "gimdiff_cli.cli.generate:generate",
     "info": "gimdiff_cli.cli.info:info",
     "init-model": "gimdiff_cli.cli.init_model:init_model",
+    "render": "gimdiff_cli.cli.render:render",
 }
 
 # Exit codes: 0 ok, 1 bad input (one line on stderr), 2 bad usage (click), 3 internal error.

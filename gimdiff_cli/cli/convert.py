@@ -28,7 +28,8 @@ def _shard(ctx, param, value):
               help="OUT.npz for one mesh; a folder when MESH is a folder.")
 @click.option("--resolution", default=768, show_default=True, type=click.IntRange(8, 4096), help="GIM size in pixels.")
 @click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
-              help="Also write a PNG: albedo | positions | charts (one mesh only).")
+              help="Also write a PNG: albedo atlas | textured render | clay render (one mesh only).")
+@click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
 @click.option("--report", is_flag=True, help="Measure the conversion: Chamfer distance and area ratio against the source.")
 @click.option("--min-manual-uv", default=0.0, show_default=True, type=click.FloatRange(0, 1),
               help="Skip meshes whose hand-unwrapped area fraction is below this (the paper used 0.8).")
@@ -36,7 +37,7 @@ def _shard(ctx, param, value):
 @click.option("--shard", default=None, callback=_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
 @click.option("--captions", type=click.Path(exists=True, dir_okay=False),
               help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
-def convert(mesh, output, resolution, preview, report, min_manual_uv, workers, shard, captions) -> None:
+def convert(mesh, output, resolution, preview, explode, report, min_manual_uv, workers, shard, captions) -> None:
     """Convert a textured mesh (GLB, glTF, OBJ, PLY, ...) into a geometry image, charts taken
     from its own UV atlas; or every mesh under a folder, writing OUTDIR/manifest.jsonl."""
     if Path(mesh).is_dir():
@@ -46,15 +47,15 @@ def convert(mesh, output, resolution, preview, report, min_manual_uv, workers, s
         return
     if Path(output).suffix.lower() != ".npz":
         raise click.BadParameter(f"{output}: want a file ending in .npz", param_hint="-o")
-    _convert_file(mesh, output, resolution, preview, report, min_manual_uv)
+    _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv)
 
 
-def _convert_file(mesh, output, resolution, preview, report, min_manual_uv) -> None:
+def _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv) -> None:
     from exporters import atomic_write_bytes
     from exporters.png import png_bytes
     from gimdiff_cli.convert.pipeline import convert_mesh
     from gimdiff_cli.gim import save_gim
-    from gimdiff_cli.preview import gim_panels
+    from gimdiff_cli.preview import gim_figure
 
     start = time.perf_counter()
     result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv)
@@ -63,7 +64,7 @@ def _convert_file(mesh, output, resolution, preview, report, min_manual_uv) -> N
         message(f"warning: {w}")
     paths = [save_gim(result.gim, output)]
     if preview:
-        paths.append(atomic_write_bytes(preview, png_bytes(gim_panels(result.gim))))
+        paths.append(atomic_write_bytes(preview, png_bytes(gim_figure(result.gim, explode=explode))))
     message(f"{mesh}: {r['charts']} charts ({r['charts_mirrored']} mirrored, {r['charts_xatlas']} from xatlas), "
             f"hand UVs {r['hand_uv_fraction']:.0%}, coverage {r['coverage']:.0%}, {time.perf_counter() - start:.2f} s")
     if report:

@@ -15,7 +15,10 @@ from gimdiff_cli.cli._output import message, output_suffix, written
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               callback=output_suffix(MESH_SUFFIXES), help="OUT.glb or OUT.obj (with .mtl and .png beside it).")
 @click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart.")
-def extract(gim_path: str, output: str, merge_parts: bool) -> None:
+@click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
+              help="Also write a PNG: albedo atlas | textured render | clay render.")
+@click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
+def extract(gim_path: str, output: str, merge_parts: bool, preview: str | None, explode: float) -> None:
     """Triangulate a geometry image (.npz) into a mesh with one part per chart."""
     from exporters import export_mesh
     from gimdiff_cli.errors import InputError
@@ -28,6 +31,12 @@ def extract(gim_path: str, output: str, merge_parts: bool) -> None:
     if not mesh.parts:
         raise InputError(f"{gim_path}: no surface: no 2x2 block of valid pixels within one chart")
     paths = export_mesh(mesh, output)
+    if preview:
+        from exporters import atomic_write_bytes
+        from exporters.png import png_bytes
+        from gimdiff_cli.preview import gim_figure
+
+        paths.append(atomic_write_bytes(preview, png_bytes(gim_figure(gim, explode=explode))))
     message(f"{len(mesh.parts)} parts, {mesh.num_vertices:,} vertices, {mesh.num_faces:,} faces "
             f"-> {output} ({time.perf_counter() - start:.2f} s)")
     written(paths)

@@ -39,14 +39,15 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--save-gim", type=click.Path(dir_okay=False), callback=output_suffix((".npz",)),
               help="Also write the decoded GIM (always, even when no surface survives).")
 @click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
-              help="Also write a PNG: albedo | positions | charts.")
+              help="Also write a PNG: albedo atlas | textured render | clay render.")
+@click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
 @click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart.")
 @click.option("--ip-adapter", type=click.Path(exists=True, dir_okay=False),
               help="A local diffusers-format IP-Adapter .safetensors for the base (image_encoder/ beside it).")
 @click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
 @click.option("--ip-scale", default=1.0, show_default=True, type=float, help="IP-Adapter strength.")
 def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, guidance_rescale, negative,
-             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, merge_parts,
+             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, explode, merge_parts,
              ip_adapter, style_image, ip_scale) -> None:
     """Generate a textured 3D object from PROMPT."""
     from exporters import atomic_write_bytes, export_mesh
@@ -55,7 +56,7 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
     from gimdiff_cli.generate import GenerateRequest, generate as run
     from gimdiff_cli.gim import save_gim as write_gim
     from gimdiff_cli.mesh import extract_mesh
-    from gimdiff_cli.preview import gim_panels
+    from gimdiff_cli.preview import gim_figure
     from gimdiff_cli.runtime import open_backend
 
     if model is None:
@@ -77,7 +78,7 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
         if save_gim:
             paths.append(write_gim(gim, numbered(Path(save_gim), k, num_samples)))
         if preview:
-            paths.append(atomic_write_bytes(numbered(Path(preview), k, num_samples), png_bytes(gim_panels(gim))))
+            paths.append(atomic_write_bytes(numbered(Path(preview), k, num_samples), png_bytes(gim_figure(gim, explode=explode))))
         mesh = extract_mesh(gim, merge_parts=merge_parts)
         if not mesh.parts:
             empty.append(k)

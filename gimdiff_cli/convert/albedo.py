@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from gimdiff_cli.convert.load import SourceMesh, linear_to_srgb, srgb_to_linear
+from gimdiff_cli.mesh.texture import sample_texture
 
 
 def sample_albedo(mesh: SourceMesh, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -26,25 +27,3 @@ def sample_albedo(mesh: SourceMesh, face: np.ndarray, bary: np.ndarray) -> np.nd
             colour *= srgb_to_linear(rgb / 255.0)
         out[sel] = colour
     return np.round(linear_to_srgb(out) * 255.0).astype(np.uint8)
-
-
-def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup with repeat wrapping (glTF's default sampler).
-
-    image: (H, W, 3) uint8, row 0 at the top; uv: (N, 2) with v up (v = 1 is the top row).
-    Returns (N, 3) float64 in 0..255.
-    """
-    h, w = image.shape[:2]
-    x = uv[:, 0] * w - 0.5
-    y = (1.0 - uv[:, 1]) * h - 0.5
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, y0 = x0.astype(np.int64) % w, y0.astype(np.int64) % h
-    x1, y1 = (x0 + 1) % w, (y0 + 1) % h
-    flat = image.reshape(-1, image.shape[2])
-
-    def tap(yy: np.ndarray, xx: np.ndarray) -> np.ndarray:  # gather uint8 texels, then widen
-        return np.take(flat, yy * w + xx, axis=0).astype(np.float64)
-
-    return ((tap(y0, x0) * (1 - fx) + tap(y0, x1) * fx) * (1 - fy)
-            + (tap(y1, x0) * (1 - fx) + tap(y1, x1) * fx) * fy)
