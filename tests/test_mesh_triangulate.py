@@ -163,3 +163,24 @@ def test_extract_mesh_normals_texture_and_merge():
     assert len(merged.parts) == 1
     assert merged.num_faces == mesh.num_faces and merged.num_vertices == mesh.num_vertices
     np.testing.assert_array_equal(merged.parts[0].vertices, np.concatenate([p.vertices for p in mesh.parts]))
+
+
+def test_crease_normals_keep_hard_edges_and_smooth_the_rest():
+    # A GIM folded at a right angle down its middle column: x < 0 lies flat, x > 0 stands up.
+    h, w = 6, 9
+    i, j = np.mgrid[0:h, 0:w].astype(np.float32)
+    u = j - 4
+    xyz = np.stack([np.minimum(u, 0), np.maximum(u, 0), -i], -1).astype(np.float32)
+    gim = GeometryImage(xyz=xyz, mask=np.ones((h, w), bool), albedo=np.zeros((h, w, 3), np.uint8),
+                        chart=np.zeros((h, w), np.int32))
+    smooth = extract_mesh(gim).parts[0]
+    hard = extract_mesh(gim, crease_angle=30).parts[0]
+    assert len(hard.vertices) > len(smooth.vertices) == h * w, "fold vertices are split"
+    n = face_normals(hard.vertices, hard.faces)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    # Every corner's normal is within the crease angle of its face's normal.
+    cos = np.einsum("fkc,fc->fk", hard.normals[hard.faces], n)
+    assert cos.min() > np.cos(np.radians(30)) - 1e-5
+    assert np.array_equal(np.unique(hard.vertices, axis=0), np.unique(smooth.vertices, axis=0)), "positions kept"
+    # A gently curved sheet keeps one vertex per pixel.
+    assert len(extract_mesh(grid_gim(8, 8), crease_angle=30).parts[0].vertices) == 64

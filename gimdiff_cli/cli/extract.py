@@ -17,10 +17,12 @@ from gimdiff_cli.cli._output import message, output_suffix, written
 @click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart.")
 @click.option("--stitch/--no-stitch", default=True, show_default=True,
               help="Close the cracks between charts by snapping their seams together.")
+@click.option("--crease-angle", default=60.0, show_default=True, type=click.FloatRange(0, 180),
+              help="Normals: keep edges sharper than this (degrees) hard; 180 smooths everything.")
 @click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
               help="Also write a PNG: albedo atlas | textured render | clay render.")
 @click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
-def extract(gim_path: str, output: str, merge_parts: bool, stitch: bool, preview: str | None, explode: float) -> None:
+def extract(gim_path: str, output: str, merge_parts: bool, stitch: bool, crease_angle: float, preview: str | None, explode: float) -> None:
     """Triangulate a geometry image (.npz) into a mesh with one part per chart."""
     from exporters import export_mesh
     from gimdiff_cli.errors import InputError
@@ -29,7 +31,8 @@ def extract(gim_path: str, output: str, merge_parts: bool, stitch: bool, preview
 
     start = time.perf_counter()
     gim = load_gim(gim_path)
-    mesh = extract_mesh(gim, merge_parts=merge_parts, stitch=stitch)
+    mesh = extract_mesh(gim, merge_parts=merge_parts, stitch=stitch,
+                            crease_angle=None if crease_angle >= 180 else crease_angle)
     if not mesh.parts:
         raise InputError(f"{gim_path}: no surface: no 2x2 block of valid pixels within one chart")
     paths = export_mesh(mesh, output)

@@ -35,3 +35,29 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out[ok] = acc[ok] / length[ok, None]
     out[~ok] = FALLBACK_NORMAL
     return out
+
+
+def split_creases(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                  angle_deg: float = 60.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keep creases sharp: a face corner whose face normal is more than `angle_deg` from the
+    smooth vertex normal gets its own copy of the vertex with the face's normal.
+
+    vertices (V, 3), faces (F, 3), normals (V, 3) smooth unit normals -> (faces (F, 3) into the
+    grown vertex list, source (V',) index of each vertex's original (so UVs and positions copy
+    exactly), normals (V', 3)). Flat regions and gentle curvature keep one vertex per position.
+    """
+    fn = face_normals(vertices, faces).astype(np.float64)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+    corner_n = normals[faces].astype(np.float64)  # (F, 3, 3)
+    cos = np.einsum("fkc,fc->fk", corner_n, fn)
+    sharp = cos < np.cos(np.radians(angle_deg))
+    if not sharp.any():
+        return faces, np.arange(len(vertices)), normals
+    f_idx, k_idx = np.nonzero(sharp)
+    # One new vertex per (original vertex, face) corner that breaks away from the smooth normal.
+    new_ids = len(vertices) + np.arange(len(f_idx))
+    out_faces = faces.copy()
+    source = np.concatenate([np.arange(len(vertices)), faces[f_idx, k_idx]])
+    out_faces[f_idx, k_idx] = new_ids
+    out_normals = np.concatenate([normals, fn[f_idx].astype(np.float32)])
+    return out_faces, source, out_normals

@@ -38,13 +38,20 @@ class MeshPart:
             if a is not None and a.shape != (len(v), 2 if key == "uv" else 3):
                 raise ValueError(f"part {self.name}: {key} have shape {a.shape}, want ({len(v)}, {2 if key == 'uv' else 3})")
 
-    def with_normals(self) -> "MeshPart":
-        """This part with smooth, area-weighted unit vertex normals filled in."""
-        from gimdiff_cli.mesh.normals import vertex_normals
+    def with_normals(self, crease_angle: float | None = None) -> "MeshPart":
+        """This part with smooth, area-weighted unit vertex normals filled in; with `crease_angle`
+        (degrees), corners more than that from the smooth normal get their own vertex and the
+        face's normal, so hard edges stay hard (mesh/normals.py split_creases)."""
+        from gimdiff_cli.mesh.normals import split_creases, vertex_normals
 
         if self.normals is not None:
             return self
-        return replace(self, normals=vertex_normals(self.vertices, self.faces))
+        normals = vertex_normals(self.vertices, self.faces)
+        if crease_angle is None:
+            return replace(self, normals=normals)
+        faces, source, normals = split_creases(self.vertices, self.faces, normals, crease_angle)
+        return replace(self, vertices=self.vertices[source], faces=faces, normals=normals,
+                       uv=None if self.uv is None else self.uv[source])
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,8 +69,8 @@ class MeshParts:
     def num_vertices(self) -> int:
         return sum(len(p.vertices) for p in self.parts)
 
-    def with_normals(self) -> "MeshParts":
-        return replace(self, parts=[p.with_normals() for p in self.parts])
+    def with_normals(self, crease_angle: float | None = None) -> "MeshParts":
+        return replace(self, parts=[p.with_normals(crease_angle) for p in self.parts])
 
     def merged(self, name: str = "mesh") -> "MeshParts":
         """All parts concatenated into one (indices offset; UVs and normals kept where every part has them)."""

@@ -150,11 +150,12 @@ def _compact_labels(labels: np.ndarray) -> tuple[np.ndarray, int]:
     return out, len(ids)
 
 
-def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: bool = False) -> MeshParts:
+def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: bool = False,
+                 crease_angle: float | None = None) -> MeshParts:
     """A GeometryImage -> its textured mesh: one part per chart (or one merged part), UVs at pixel
     centres, the albedo bled into the background so that filtering never samples it, smooth
-    vertex normals unless `normals` is False, and chart seams zippered when `stitch` is True
-    (mesh/stitch.py; the commands do it by default)."""
+    vertex normals unless `normals` is False (hard edges split off beyond `crease_angle` degrees),
+    and chart seams zippered when `stitch` is True (mesh/stitch.py; the commands do both by default)."""
     parts, _ = triangulate_gim(gim.xyz, gim.mask, gim.chart)
     mesh = MeshParts(parts=parts, texture=bleed_texture(gim.albedo, gim.mask))
     if stitch:
@@ -163,4 +164,4 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
         mesh = zipper(mesh)
     if merge_parts:
         mesh = mesh.merged()
-    return mesh.with_normals() if normals else mesh
+    return mesh.with_normals(crease_angle) if normals else mesh
