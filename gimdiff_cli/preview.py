@@ -26,13 +26,14 @@ def gim_panels(gim: GeometryImage) -> np.ndarray:
     return np.concatenate([albedo, pad, pos, pad, charts], axis=1)
 
 
-def gim_figure(gim: GeometryImage, size: int = 384, explode: float = 0.0) -> np.ndarray:
+def gim_figure(gim: GeometryImage, size: int = 384, explode: float = 0.0, mesh=None) -> np.ndarray:
     """The paper's figure row for a GIM: its albedo atlas | textured render | clay render, and an
-    exploded view of the parts when `explode` > 0. A GIM with no surface shows the atlas alone."""
+    exploded view of the parts when `explode` > 0. `mesh` is what to render (the exported mesh,
+    stitched or decimated); by default the GIM's plain extraction. No surface: the atlas alone."""
     from gimdiff_cli.mesh import extract_mesh
     from gimdiff_cli.render import figure_row, soup_from_mesh_parts
 
-    mesh = extract_mesh(gim)
+    mesh = extract_mesh(gim) if mesh is None else mesh
     if not mesh.parts:
         from PIL import Image
 

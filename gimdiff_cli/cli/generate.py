@@ -46,12 +46,13 @@ def numbered(path: Path, k: int, n: int) -> Path:
               help="Close the cracks between charts by snapping their seams together.")
 @click.option("--crease-angle", default=60.0, show_default=True, type=click.FloatRange(0, 180),
               help="Normals: keep edges sharper than this (degrees) hard; 180 smooths everything.")
+@click.option("--max-faces", type=click.IntRange(1, None), help="Polygon budget: decimate the parts in proportion.")
 @click.option("--ip-adapter", type=click.Path(exists=True, dir_okay=False),
               help="A local diffusers-format IP-Adapter .safetensors for the base (image_encoder/ beside it).")
 @click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
 @click.option("--ip-scale", default=1.0, show_default=True, type=float, help="IP-Adapter strength.")
 def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, guidance_rescale, negative,
-             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, explode, merge_parts, stitch, crease_angle,
+             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, explode, merge_parts, stitch, crease_angle, max_faces,
              ip_adapter, style_image, ip_scale) -> None:
     """Generate a textured 3D object from PROMPT."""
     from exporters import atomic_write_bytes, export_mesh
@@ -81,10 +82,11 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
     for k, gim in enumerate(result.gims):
         if save_gim:
             paths.append(write_gim(gim, numbered(Path(save_gim), k, num_samples)))
-        if preview:
-            paths.append(atomic_write_bytes(numbered(Path(preview), k, num_samples), png_bytes(gim_figure(gim, explode=explode))))
         mesh = extract_mesh(gim, merge_parts=merge_parts, stitch=stitch,
-                            crease_angle=None if crease_angle >= 180 else crease_angle)
+                            crease_angle=None if crease_angle >= 180 else crease_angle, max_faces=max_faces)
+        if preview:
+            figure = gim_figure(gim, explode=explode, mesh=mesh)
+            paths.append(atomic_write_bytes(numbered(Path(preview), k, num_samples), png_bytes(figure)))
         if not mesh.parts:
             empty.append(k)
             continue

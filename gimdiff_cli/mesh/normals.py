@@ -47,10 +47,12 @@ def split_creases(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
     exactly), normals (V', 3)). Flat regions and gentle curvature keep one vertex per position.
     """
     fn = face_normals(vertices, faces).astype(np.float64)
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+    length = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn /= np.maximum(length, 1e-30)
     corner_n = normals[faces].astype(np.float64)  # (F, 3, 3)
     cos = np.einsum("fkc,fc->fk", corner_n, fn)
-    sharp = cos < np.cos(np.radians(angle_deg))
+    # Zero-area faces have no direction of their own: they keep the smooth normals.
+    sharp = (cos < np.cos(np.radians(angle_deg))) & (length > 0)
     if not sharp.any():
         return faces, np.arange(len(vertices)), normals
     f_idx, k_idx = np.nonzero(sharp)

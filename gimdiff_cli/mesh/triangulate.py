@@ -151,17 +151,34 @@ def _compact_labels(labels: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: bool = False,
-                 crease_angle: float | None = None) -> MeshParts:
+                 crease_angle: float | None = None, max_faces: int | None = None) -> MeshParts:
     """A GeometryImage -> its textured mesh: one part per chart (or one merged part), UVs at pixel
     centres, the albedo bled into the background so that filtering never samples it, smooth
     vertex normals unless `normals` is False (hard edges split off beyond `crease_angle` degrees),
-    and chart seams zippered when `stitch` is True (mesh/stitch.py; the commands do both by default)."""
+    chart seams zippered when `stitch` is True (mesh/stitch.py; the commands do both by default),
+    and at most `max_faces` faces when given (mesh/decimate.py)."""
     parts, _ = triangulate_gim(gim.xyz, gim.mask, gim.chart)
     mesh = MeshParts(parts=parts, texture=bleed_texture(gim.albedo, gim.mask))
     if stitch:
         from gimdiff_cli.mesh.stitch import stitch as zipper
 
         mesh = zipper(mesh)
+    if max_faces is not None:  # after stitching: decimation keeps borders where it can
+        from gimdiff_cli.mesh.decimate import decimate
+
+        before = _open_length(mesh) if stitch else 0.0
+        mesh = decimate(mesh, max_faces)
+        if stitch and _open_length(mesh) > 1.05 * before:
+            mesh = zipper(mesh)  # a small budget had to simplify borders too: zipper the coarser seams
     if merge_parts:
         mesh = mesh.merged()
     return mesh.with_normals(crease_angle) if normals else mesh
+
+
+def _open_length(mesh: MeshParts) -> float:
+    from gimdiff_cli.mesh.stitch import open_boundary_length
+
+    if not mesh.parts:
+        return 0.0
+    merged = mesh.merged().parts[0]
+    return open_boundary_length(merged.vertices, merged.faces)
