@@ -119,7 +119,7 @@ def test_convert_one_mesh_with_preview_and_report(tmp_path):
     assert facts["charts"] == 6 and facts["meta"]["convert"]["hand_uv_fraction"] == 1.0
     from PIL import Image
 
-    assert Image.open(tmp_path / "cube.png").size == (96 * 3 + 8, 96)
+    assert Image.open(tmp_path / "cube.png").size == (3 * 384 + 2 * 6, 384), "atlas | textured | clay"
     # The GIM extracts back into a six-part mesh.
     assert run("extract", tmp_path / "cube.npz", "-o", tmp_path / "back.glb").returncode == 0
     assert json.loads(run("info", tmp_path / "back.glb", "--json").stdout)["parts"] == 6
