@@ -28,3 +28,30 @@ def output_suffix(allowed: tuple[str, ...]):
         return value
 
     return check
+
+
+def mesh_options(command):
+    """The options every command that writes a mesh shares: parts, stitching, normals, budget,
+    and the preview picture. Read them back with `mesh_settings`."""
+    options = [
+        click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart."),
+        click.option("--stitch/--no-stitch", default=True, show_default=True,
+                     help="Close the cracks between charts by snapping their seams together."),
+        click.option("--crease-angle", default=60.0, show_default=True, type=click.FloatRange(0, 180),
+                     help="Normals: keep edges sharper than this (degrees) hard; 180 smooths everything."),
+        click.option("--max-faces", type=click.IntRange(1, None), help="Polygon budget: decimate the parts in proportion."),
+        click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
+                     help="Also write a PNG: albedo atlas | textured render | clay render."),
+        click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def mesh_settings(options: dict) -> tuple[dict, str | None, float]:
+    """Pop the `mesh_options` values -> (extract_mesh keyword arguments, preview path, explode)."""
+    crease = options.pop("crease_angle")
+    extract = {"merge_parts": options.pop("merge_parts"), "stitch": options.pop("stitch"),
+               "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces")}
+    return extract, options.pop("preview"), options.pop("explode")

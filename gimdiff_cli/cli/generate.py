@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from exporters import MESH_SUFFIXES
-from gimdiff_cli.cli._output import message, output_suffix, written
+from gimdiff_cli.cli._output import mesh_options, mesh_settings, message, output_suffix, written
 
 
 def numbered(path: Path, k: int, n: int) -> Path:
@@ -38,22 +38,14 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--backend", default="auto", show_default=True, type=click.Choice(["auto", "torch", "onnx"]))
 @click.option("--save-gim", type=click.Path(dir_okay=False), callback=output_suffix((".npz",)),
               help="Also write the decoded GIM (always, even when no surface survives).")
-@click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
-              help="Also write a PNG: albedo atlas | textured render | clay render.")
-@click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
-@click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart.")
-@click.option("--stitch/--no-stitch", default=True, show_default=True,
-              help="Close the cracks between charts by snapping their seams together.")
-@click.option("--crease-angle", default=60.0, show_default=True, type=click.FloatRange(0, 180),
-              help="Normals: keep edges sharper than this (degrees) hard; 180 smooths everything.")
-@click.option("--max-faces", type=click.IntRange(1, None), help="Polygon budget: decimate the parts in proportion.")
+@mesh_options
 @click.option("--ip-adapter", type=click.Path(exists=True, dir_okay=False),
               help="A local diffusers-format IP-Adapter .safetensors for the base (image_encoder/ beside it).")
 @click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
 @click.option("--ip-scale", default=1.0, show_default=True, type=float, help="IP-Adapter strength.")
 def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, guidance_rescale, negative,
-             num_samples, resolution, sampler, device, dtype, backend, save_gim, preview, explode, merge_parts, stitch, crease_angle, max_faces,
-             ip_adapter, style_image, ip_scale) -> None:
+             num_samples, resolution, sampler, device, dtype, backend, save_gim, ip_adapter, style_image, ip_scale,
+             **options) -> None:
     """Generate a textured 3D object from PROMPT."""
     from exporters import atomic_write_bytes, export_mesh
     from exporters.png import png_bytes
@@ -78,12 +70,12 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
     with click.progressbar(length=steps or engine.settings.get("defaults", {}).get("steps", 25),
                            label="gimdiff: sampling", file=click.get_text_stream("stderr")) as bar:
         result = run(engine, req, progress=lambda i, n: bar.update(1))
+    settings, preview, explode = mesh_settings(options)
     paths, empty = [], []
     for k, gim in enumerate(result.gims):
         if save_gim:
             paths.append(write_gim(gim, numbered(Path(save_gim), k, num_samples)))
-        mesh = extract_mesh(gim, merge_parts=merge_parts, stitch=stitch,
-                            crease_angle=None if crease_angle >= 180 else crease_angle, max_faces=max_faces)
+        mesh = extract_mesh(gim, **settings)
         if preview:
             figure = gim_figure(gim, explode=explode, mesh=mesh)
             paths.append(atomic_write_bytes(numbered(Path(preview), k, num_samples), png_bytes(figure)))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from gimdiff_cli import __version__
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.jsonfile import read_json_object
 
 INDEX = "gimdiff_bundle.json"
 FORMAT = "gimdiff-bundle"
@@ -37,13 +38,8 @@ def read_index(path: str | os.PathLike) -> dict:
     index_path = path / INDEX
     if not path.is_dir():
         raise InputError(f"{path}: not a folder (a gimdiff bundle is a folder with {INDEX})")
-    if not index_path.is_file():
-        raise InputError(f"{index_path}: missing (is {path} a gimdiff bundle?)")
-    try:
-        index = json.loads(index_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{index_path}: not valid JSON ({e})") from None
-    if not isinstance(index, dict) or index.get("format") != FORMAT:
+    index = read_json_object(index_path, missing=f"missing (is {path} a gimdiff bundle?)")
+    if index.get("format") != FORMAT:
         raise InputError(f"{index_path}: not a gimdiff bundle index (format {index.get('format')!r})")
     version = index.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:

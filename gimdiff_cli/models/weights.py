@@ -14,22 +14,15 @@ from pathlib import Path
 import torch
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.jsonfile import read_json_object
 
 WEIGHT_NAMES = ("model.safetensors", "diffusion_pytorch_model.safetensors")
 PICKLE_SUFFIXES = (".bin", ".ckpt", ".pt", ".pth", ".pkl")
 
 
 def read_config(folder: Path) -> dict:
-    path = Path(folder) / "config.json"
-    if not path.is_file():
-        raise InputError(f"{path}: missing")
-    try:
-        config = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(config, dict):
-        raise InputError(f"{path}: want a JSON object")
-    return config
+    """A component folder's config.json."""
+    return read_json_object(Path(folder) / "config.json")
 
 
 def weight_files(folder: Path) -> list[Path]:

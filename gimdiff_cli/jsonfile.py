@@ -1,0 +1,22 @@
+"""Reading the JSON files of bundles and configs, with errors that name the file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from gimdiff_cli.errors import InputError
+
+
+def read_json_object(path: Path, missing: str = "missing") -> dict:
+    """The JSON object in `path`, or InputError: `{path}: {missing}`, not valid JSON, not an object."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {missing}")
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(value, dict):
+        raise InputError(f"{path}: want a JSON object, found a {type(value).__name__}")
+    return value
