@@ -29,6 +29,8 @@ from gimdiff_cli.gim import GeometryImage
 # is grown by this many boundary rings, so that the mesh reaches the chart's true border.
 GAP_PIXELS = 2
 BOUNDARY_RINGS = 1
+# Rounds of "re-unwrap the charts that overlap themselves, lay out again" before giving up.
+REUNWRAP_ROUNDS = 4
 
 
 class Rejected(InputError):
@@ -58,18 +60,21 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
         raise Rejected(f"{path}: {charts.hand_area_fraction:.1%} of the surface has hand-made UVs, "
                        f"below --min-manual-uv {min_manual_uv:.0%}")
     packing, tri_px, raster = _layout_and_raster(charts, resolution)
-    overlapping = np.unique(charts.chart[_overlapping_faces(raster)])
+    unwrap = np.zeros(mesh.num_faces, bool)
     reunwrapped = 0
-    if len(overlapping):  # a chart overlapping itself: hand it to xatlas and lay out again
-        unwrap = np.zeros(mesh.num_faces, bool)
+    for _ in range(REUNWRAP_ROUNDS):
+        overlapping = np.unique(charts.chart[_overlapping_faces(raster)])
+        if not len(overlapping):
+            break
+        # A chart overlapping itself: hand it to xatlas and lay out again. Whether a slight fold
+        # covers a pixel centre depends on the scale, which the new layout changes, so repeat.
         unwrap[charts.face[np.isin(charts.chart, overlapping)]] = True
-        reunwrapped = int(len(overlapping))
+        reunwrapped += int(len(overlapping))
         charts = build_charts(mesh, unwrap=unwrap)
         packing, tri_px, raster = _layout_and_raster(charts, resolution)
-        left = _overlapping_faces(raster)
-        if len(left):
-            raise InputError(f"{path}: UV layout is not injective even after re-unwrapping "
-                             f"({int((raster.coverage > 1).sum())} pixels covered twice)")
+    if (raster.coverage > 1).any():
+        raise InputError(f"{path}: UV layout is not injective even after re-unwrapping "
+                         f"({int((raster.coverage > 1).sum())} pixels covered twice)")
     raster = extend_boundary(raster, tri_px, charts.chart, rings=BOUNDARY_RINGS)
     gim = _sample(mesh, charts, raster, resolution, path)
     lost = int(packing.too_small.sum())
@@ -109,8 +114,9 @@ def _layout_and_raster(charts: Charts, resolution: int) -> tuple[Packing, np.nda
     corner_chart = np.repeat(charts.chart, 3)
     lo = np.stack([np.minimum.reduceat(flat[:, d], starts * 3) for d in range(2)], 1)
     hi = np.stack([np.maximum.reduceat(flat[:, d], starts * 3) for d in range(2)], 1)
-    packing = pack_charts(hi - lo, resolution, gap=GAP_PIXELS, margin=BOUNDARY_RINGS)
     local = flat - lo[corner_chart]
+    packing = pack_charts(hi - lo, resolution, gap=GAP_PIXELS, margin=BOUNDARY_RINGS,
+                          triangles=local.reshape(-1, 3, 2), chart_of_triangle=charts.chart)
     size = (hi - lo)[corner_chart]
     turned = packing.turned[corner_chart]
     # The quarter turn (u, v) -> (h - v, u) keeps the winding; so does v up -> rows down combined
