@@ -161,6 +161,18 @@ def test_point_to_surface_distance_duplicate_faces_and_far_points():
     np.testing.assert_allclose(point_to_surface_distance(p, v, f), brute_distance(p, v, f), rtol=0, atol=1e-12)
 
 
+def test_point_to_surface_distance_slivers():
+    # A cylinder of 256 sections: fans of needles on the caps, long thin strips on the side, which
+    # the search cuts into slices; plus a flat obtuse sliver (a "cap" of height 1e-4).
+    m = trimesh.creation.cylinder(radius=1, height=3, sections=256)
+    v = np.concatenate([m.vertices, [[-2, -2, 0], [2, -2, 0], [0.3, -2, 1e-4]]])
+    f = np.concatenate([m.faces, [[len(v) - 3, len(v) - 2, len(v) - 1]]])
+    rng = np.random.default_rng(6)
+    p = np.concatenate([sample_surface(v, f, 300, seed=2) + rng.normal(0, 0.01, (300, 3)),
+                        rng.normal(0, 1.5, (100, 3))])
+    np.testing.assert_allclose(point_to_surface_distance(p, v, f), brute_distance(p, v, f), rtol=0, atol=1e-12)
+
+
 def test_identical_meshes_read_exactly_zero():
     for v, f in (wobbly_sphere(3), cad_like()):
         out = surface_distance(v, f, v, f, samples=20_000)
@@ -185,6 +197,20 @@ def test_missing_half_shows_in_one_direction_only():
     assert out["dst_to_src"] == 0.0  # every dst sample lies on a src triangle
     assert out["src_to_dst"] > 0.2 > out["dst_to_src"]
     assert out["area_ratio"] == pytest.approx(0.5, abs=0.02)
+
+
+def test_max_pct_diag_is_the_99th_percentile():
+    # dst = the unit square plus a patch of 3 % of its area floating 1 above it: 2.9 % of the dst
+    # samples lie at distance 1, the rest at 0, so the 99th percentile is 1 and the median 0.
+    side = np.sqrt(0.03)
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    patch = np.array([[0.4, 0.4, 1], [0.4 + side, 0.4, 1], [0.4 + side, 0.4 + side, 1], [0.4, 0.4 + side, 1]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    out = surface_distance(v, f, np.concatenate([v, patch]), np.concatenate([f, f + 4]), samples=20_000)
+    assert out["src_to_dst"] == 0.0
+    assert out["dst_to_src"] == pytest.approx(0.03 / 1.03, abs=0.005)
+    assert out["max_pct_diag"] == pytest.approx(100 / np.sqrt(2), rel=1e-9)
+    assert out["area_ratio"] == pytest.approx(1.03, rel=1e-12)
 
 
 def test_area_is_kept_by_subdivision():
@@ -212,14 +238,12 @@ def test_sample_surface_is_uniform_and_deterministic():
     assert point_to_surface_distance(pts[:2000], v, f).max() == 0.0
     np.testing.assert_array_equal(pts, sample_surface(v, f, 100_000, seed=7))
     assert not np.array_equal(pts, sample_surface(v, f, 100_000, seed=8))
-    # Within one triangle the corner sub-triangle of half the size holds a quarter of the samples
-    # (without the sqrt trick, vertex a's would hold a half).
-    one = sample_surface(v, f[:1], 100_000, seed=9)  # corners (0,0), (1,0), (1,1)
-    for corner in np.array([[0, 0], [1, 0], [1, 1]]):
-        near = np.abs(one[:, :2] - corner).sum(1) <= 0.5 if corner[0] != corner[1] else None
-        if near is None:  # (0,0) and (1,1): the half-size corner triangles are x < 0.5 / y > 0.5
-            near = one[:, 0] < 0.5 if corner[0] == 0 else one[:, 1] > 0.5
-        assert near.mean() == pytest.approx(0.25, abs=0.01), corner
+    # Within one triangle each corner's half-size sub-triangle holds a quarter of the samples
+    # (without the sqrt trick, the one at vertex a would hold half).
+    one = sample_surface(v, f[:1], 100_000, seed=9)  # the triangle 0 <= y <= x <= 1
+    x, y = one[:, 0], one[:, 1]
+    for corner, inside in (("(0, 0)", x < 0.5), ("(1, 0)", x - y > 0.5), ("(1, 1)", y > 0.5)):
+        assert inside.mean() == pytest.approx(0.25, abs=0.01), corner
 
 
 def test_bad_input_is_named():

@@ -1,11 +1,8 @@
-"""How closely a mesh matches another one: surface sampling, exact point-to-triangle distance and
-the symmetric mean point-to-surface distance `gimdiff convert` reports for the mesh it extracts
-back from a geometry image.
-
-Distances are point-to-SURFACE: samples of one mesh against the triangles of the other, both ways,
-with the true closest point on each triangle (Ericson, Real-Time Collision Detection, 5.1.5), so
-identical meshes read exactly 0 and sub-0.1 % differences are resolved, unlike a nearest-vertex
-approximation. The search for the nearest triangle is exact too; see `point_to_surface_distance`.
+"""How closely one mesh matches another: the symmetric mean point-to-SURFACE distance that
+`gimdiff convert` reports for the mesh it extracts back from a geometry image. Samples of each mesh
+are measured against the other's triangles with the true closest point (Ericson, Real-Time
+Collision Detection 5.1.5) and an exact nearest-triangle search, so identical meshes read exactly
+0 and sub-0.1 % differences are resolved, unlike with a nearest-vertex approximation.
 """
 
 from __future__ import annotations
@@ -15,28 +12,21 @@ import itertools
 import numpy as np
 from scipy.spatial import cKDTree
 
-# Thin triangles are cut into slices about this many heights long (see _slice_slivers), into at
-# most _MAX_SLICES slices each and _PIECES pieces in all (or twice the faces) before slices grow.
-_SLICE_ASPECT = 4.0
-_MAX_SLICES = 256
-_PIECES = 1 << 21
-# Triangles are grouped by bounding radius in classes this wide; the bound of a class uses its
-# largest radius, so a single big triangle never inflates the search among many small ones.
-_CLASS_RATIO = 4.0
-# Triangles smaller than the largest by more than _CLASS_RATIO ** (_MAX_CLASSES - 1) share the last
-# class: their radius is negligible there, and the number of tree queries per point stays bounded.
-_MAX_CLASSES = 8
-# Points queried per KD-tree call: bounds the (points, k) neighbour arrays to about 50 MB.
+# Thin triangles are cut into slices about this many heights long (see _slice_slivers), at most
+# _MAX_SLICES each; slices get longer where the pieces would exceed their budget.
+_SLICE_ASPECT, _MAX_SLICES = 4.0, 256
+# Triangles are grouped by bounding radius in classes this wide, so that the bound of a class (its
+# largest radius) stays close to its members' own; ones under 4^-7 of the largest share a class.
+_CLASS_RATIO, _MAX_CLASSES = 2.0, 14
+# (point, candidate) pairs per search batch: bounds its arrays to about 70 MB.
 _ROWS = 1 << 21
-# (point, triangle) rows per kernel call: its ~40 temporaries then stay in cache, which makes it
-# about 3x faster than on 500k rows at once.
+# Rows per kernel call: its ~40 temporaries then stay in cache (3x faster than 500k rows at once).
 _CHUNK = 1 << 13
-# A triangle whose height is below 1e-8 of its longest edge (|n|^2 < 1e-16 L^4) is treated as
-# degenerate: its barycentric tests lose all precision there, while its edges are at most that
-# height from any of its points, so the edge fallback is then the more accurate answer.
+# A triangle lower than 1e-8 of its longest edge (|n|^2 < 1e-16 L^4) is degenerate: region tests
+# lose all precision there, while its edges lie within that height of all its points.
 _SLIVER = 1e-16
-# A closest point this many ulps (of the largest coordinate involved) from its query point is taken
-# to be the point itself: a sample on a triangle can only be stored rounded, a few ulps off it.
+# A closest point this many ulps (of the largest coordinate involved) from its query point is the
+# point itself: a sample on a triangle can only be stored rounded, a few ulps off its plane.
 _SNAP_ULPS = 64
 
 
@@ -94,15 +84,6 @@ def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
 
 
-def _closest_on_segments(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
-    """(3, N) closest points of segments s0 -> s1 to points p, all (3, N); a zero-length segment
-    gives s0."""
-    d = s1 - s0
-    den = _dot(d, d)
-    t = np.divide(_dot(p - s0, d), den, out=np.zeros_like(den), where=den > 0)
-    return s0 + np.clip(t, 0.0, 1.0) * d
-
-
 def _closest(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """The kernel of `closest_point_on_triangles` on (3, N) coordinate-major arrays, whose rows are
     contiguous: the arithmetic then runs on flat (N,) arrays, several times faster than on (N, 3)."""
@@ -133,7 +114,12 @@ def _closest(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.n
         # A degenerate triangle is (up to its tiny height) the union of its edges: take the nearest
         # edge point (the longest edge when collinear, a vertex when the corners coincide).
         pd, ad, bd, cd = p[:, degenerate], a[:, degenerate], b[:, degenerate], c[:, degenerate]
-        cands = np.stack([_closest_on_segments(pd, s0, s1) for s0, s1 in ((ad, bd), (ad, cd), (bd, cd))])
+        cands = []
+        for s0, s1 in ((ad, bd), (ad, cd), (bd, cd)):  # clamped projections; a zero edge gives s0
+            d = s1 - s0
+            t = np.divide(_dot(pd - s0, d), _dot(d, d), out=np.zeros(pd.shape[1]), where=_dot(d, d) > 0)
+            cands.append(s0 + np.clip(t, 0.0, 1.0) * d)
+        cands = np.stack(cands)  # (3 edges, 3, D)
         gap = ((cands - pd) ** 2).sum(axis=1)  # (3 edges, D)
         q[:, degenerate] = cands[np.argmin(gap, axis=0), :, np.arange(pd.shape[1])].T
     # The query point is its own closest point when it lies on the triangle up to rounding: this is
@@ -167,11 +153,24 @@ def closest_point_on_triangles(points: np.ndarray, triangles: np.ndarray) -> np.
     return out
 
 
-def _slice_slivers(corners: np.ndarray) -> np.ndarray:
-    """(3 corners, 3, F) triangles -> (3, 3, P) triangles covering exactly the same points, with each
-    thin one (longest edge over height above 2 _SLICE_ASPECT) cut across its length into slices
-    about _SLICE_ASPECT heights long. A sliver's bounding sphere is as wide as it is long, so
-    uncut, every sliver of a fan or a long strip would be a candidate for every nearby point."""
+def _piece_chunks(count: np.ndarray):
+    """Yield (owner, j) for chunks of about 2^18 pieces (bounding the temporaries of building them):
+    the item each piece comes from, of len(count), and its index 0 .. count[owner] - 1 there."""
+    ends = np.cumsum(count)
+    starts, lo = ends - count, 0
+    while lo < len(count):
+        hi = max(lo + 1, int(np.searchsorted(ends, starts[lo] + (1 << 18), side="right")))
+        owner = np.repeat(np.arange(lo, hi), count[lo:hi])
+        yield owner, np.arange(starts[lo], ends[hi - 1]) - starts[owner]
+        lo = hi
+
+
+def _slice_slivers(corners: np.ndarray, budget: int) -> np.ndarray:
+    """(3 corners, 3, F) triangles -> (3, 3, P) triangles covering the same points, each thin one
+    (longest edge over height above 2 _SLICE_ASPECT) cut across its length into slices about
+    _SLICE_ASPECT heights long. A sliver's bounding sphere is as wide as the sliver is long, so
+    uncut, every sliver of a fan or a long strip would be a candidate for every point nearby."""
+    n_in = corners.shape[2]
     a, b, c = corners
     edge2 = np.stack([_dot(b - c, b - c), _dot(c - a, c - a), _dot(a - b, a - b)])  # opposite a, b, c
     normal = np.cross(b - a, c - a, axis=0)
@@ -181,48 +180,77 @@ def _slice_slivers(corners: np.ndarray) -> np.ndarray:
         thin = np.flatnonzero(edge2.max(axis=0) > 2 * aspect * twice_area)
         if thin.size == 0:
             return corners
-        # Halve each thin triangle at the foot of its height onto its longest edge: a flat, obtuse
-        # one becomes two needles, which slice well from the apex opposite their shortest edge.
+        # Halve each at the foot of its height onto its longest edge: a flat, obtuse triangle
+        # becomes two needles, and needles slice well from the apex opposite their shortest edge.
         k = np.argmax(edge2[:, thin], axis=0)
         top, u, v = (corners[(k + s) % 3, :, thin].T for s in range(3))  # (3, T) each
         uv = v - u
         foot = u + np.clip(_dot(top - u, uv) / np.maximum(_dot(uv, uv), 1e-300), 0, 1) * uv
         halves = np.concatenate([np.stack([u, foot, top]), np.stack([foot, v, top])], axis=2)
-        step = aspect * twice_area[thin] / np.sqrt(edge2[k, thin])  # slice length: aspect heights
-        sides = (halves[1] - halves[2], halves[2] - halves[0], halves[0] - halves[1])
-        e2 = np.stack([_dot(d, d) for d in sides])  # (3, 2T) squared edges, opposite each corner
+        e2 = np.stack([_dot(d, d) for d in (halves[1] - halves[2], halves[2] - halves[0], halves[0] - halves[1])])
+        step = np.tile(aspect * twice_area[thin] / np.sqrt(edge2[k, thin]), 2)  # aspect heights
         with np.errstate(divide="ignore", invalid="ignore"):
-            m = np.ceil(np.sqrt(e2.max(axis=0)) / np.tile(step, 2))
-        m = np.clip(np.nan_to_num(m, nan=1.0, posinf=_MAX_SLICES), 1, _MAX_SLICES).astype(np.intp)
-        if len(corners[0, 0]) - thin.size + (2 * m - 1).sum() > max(_PIECES, 2 * len(corners[0, 0])):
-            aspect *= 2  # over budget: coarser slices, fewer pieces, the search does more work
-            continue
-        # Slice from the apex x opposite the shortest edge (y, z): piece j of 2m - 1 lies between
-        # the cuts s = j // 2 and s + 1, at x + (s / m)(y - x) .. x + (s / m)(z - x).
-        apex = np.argmin(e2, axis=0)
-        x, y, z = (np.take_along_axis(halves, ((apex + s) % 3)[None, None], axis=0)[0] for s in range(3))
-        owner = np.repeat(np.arange(len(m)), 2 * m - 1)
-        j = np.arange(len(owner)) - np.repeat(np.cumsum(2 * m - 1) - (2 * m - 1), 2 * m - 1) + 1
-        cut, odd, mm = j // 2, (j % 2).astype(bool), m[owner]
-        x, y, z = x[:, owner], y[:, owner], z[:, owner]
-        ys, zs = x + cut / mm * (y - x), x + cut / mm * (z - x)
-        ye, ze = x + (cut + 1) / mm * (y - x), x + (cut + 1) / mm * (z - x)
-        pieces = np.stack([ys, np.where(odd, ye, ze), np.where(odd, ze, zs)])
-        keep = np.ones(len(corners[0, 0]), bool)
-        keep[thin] = False
-        return np.concatenate([corners[:, :, keep], pieces], axis=2)
+            m = np.nan_to_num(np.ceil(np.sqrt(e2.max(axis=0)) / step), nan=1.0, posinf=_MAX_SLICES)
+        count = 2 * np.clip(m, 1, _MAX_SLICES).astype(np.intp) - 1  # pieces per half
+        if n_in - thin.size + count.sum() <= budget:
+            break
+        aspect *= 2  # over budget: coarser slices, fewer pieces, more work for the search
+    # Piece j (0 .. 2m - 2) of a half lies between the cuts s = (j + 1) // 2 and s + 1 across it,
+    # at x + (s / m)(y - x) and x + (s / m)(z - x), with x the apex opposite the shortest edge (y, z).
+    apex = np.argmin(e2, axis=0)
+    x, y, z = (np.take_along_axis(halves, ((apex + s) % 3)[None, None], axis=0)[0] for s in range(3))
+    m = (count + 1) // 2
+    out = [np.delete(corners, thin, axis=2)]
+    for owner, j in _piece_chunks(count):
+        t0, t1, odd = (j + 1) // 2 / m[owner], ((j + 1) // 2 + 1) / m[owner], j % 2 == 0
+        xo = x[:, owner]
+        dy, dz = y[:, owner] - xo, z[:, owner] - xo
+        ys, ye, zs, ze = xo + t0 * dy, xo + t1 * dy, xo + t0 * dz, xo + t1 * dz
+        out.append(np.stack([ys, np.where(odd, ye, ze), np.where(odd, ze, zs)]))
+    return np.concatenate(out, axis=2)
 
 
-def _size_classes(radius: np.ndarray) -> list[np.ndarray]:
-    """Indices of triangles grouped by bounding radius (classes _CLASS_RATIO wide), most populous first."""
+def _split_large(corners: np.ndarray, budget: int) -> np.ndarray:
+    """(3 corners, 3, F) -> (3, 3, P) triangles covering the same points, each one with a bounding
+    radius over twice the median cut into m x m similar pieces (m = radius / 2 medians, rounded
+    up): most of the surface then falls in one size class, which makes one tree serve most points."""
+    centre = corners.mean(axis=0)
+    radius = np.sqrt(((corners - centre) ** 2).sum(axis=1).max(axis=0))
+    target = 2 * np.median(radius)
+    while True:
+        big = np.flatnonzero(radius > target)
+        m = np.ceil(radius[big] / target).astype(np.intp)
+        if big.size == 0 or corners.shape[2] - big.size + (m * m).sum() <= budget:
+            break
+        target *= 1.5  # over budget: bigger pieces
+    if big.size == 0:
+        return corners
+    # Piece q of m^2 lies in row i = floor(sqrt(q)) from corner a, which holds 2i + 1 pieces,
+    # alternately pointing up (even t = q - i^2) and down, between the grid points
+    # P(i, j) = a + (i / m)(b - a) + (j / m)(c - b), 0 <= j <= i <= m.
+    out = [np.delete(corners, big, axis=2)]
+    for owner, q in _piece_chunks(m * m):
+        i = np.floor(np.sqrt(q)).astype(np.intp)
+        i -= i * i > q  # should sqrt round up
+        u, up = (q - i * i) // 2, (q - i * i) % 2 == 0
+        a, b, c = (corners[s][:, big[owner]] for s in range(3))
+        ab, bc = (b - a) / m[owner], (c - b) / m[owner]
+        grid = lambda i, j: a + i * ab + j * bc  # noqa: E731
+        out.append(np.stack([grid(i, u), np.where(up, grid(i + 1, u), grid(i + 1, u + 1)),
+                             np.where(up, grid(i + 1, u + 1), grid(i, u + 1))]))
+    return np.concatenate(out, axis=2)
+
+
+def _size_classes(radius: np.ndarray, area: np.ndarray) -> list[np.ndarray]:
+    """Indices of triangles grouped by bounding radius (classes _CLASS_RATIO wide), largest total
+    area first: samples are spread by area, so that class holds the nearest triangle of most."""
     top = radius.max()
     if top <= 0:
         return [np.arange(len(radius))]
     level = np.log(top / np.maximum(radius, top * 1e-300)) / np.log(_CLASS_RATIO)
     level = np.minimum(np.floor(level).astype(np.intp), _MAX_CLASSES - 1)
-    order = np.argsort(level, kind="stable")
-    groups = np.split(order, np.cumsum(np.bincount(level))[:-1])
-    return sorted((g for g in groups if g.size), key=len, reverse=True)
+    groups = [g for g in np.split(np.argsort(level, kind="stable"), np.cumsum(np.bincount(level))[:-1]) if g.size]
+    return sorted(groups, key=lambda g: -area[g].sum())
 
 
 def _distances(pt: np.ndarray, corners: np.ndarray, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -235,54 +263,60 @@ def _distances(pt: np.ndarray, corners: np.ndarray, points: np.ndarray, faces: n
     return out
 
 
-def _search_class(pt: np.ndarray, corners: np.ndarray, centre: np.ndarray, members: np.ndarray,
-                  reach: float, first_k: int, best: np.ndarray) -> None:
-    """Lower best (N,) in place to the distance from each point to its nearest triangle among
-    members, wherever that is smaller. pt: (3, N) points; corners: (3 corners, 3, F); centre:
-    (F, 3); reach: the largest bounding radius in members (plus slack); first_k: candidates per
-    point in the first round."""
-    tree = cKDTree(centre[members], balanced_tree=False)
-    n, p = len(members), pt.T
-    k = min(first_k, n)
-    # Round 1: the k nearest centres. Points go in order of best so far, so that each batch's
-    # common bound (a centre beyond best + reach cannot hold a winner) is tight for all of it.
+def _nearest_round(tree: cKDTree, k: int, members: np.ndarray, rad: np.ndarray, reach: float,
+                   pt: np.ndarray, corners: np.ndarray, best: np.ndarray) -> np.ndarray:
+    """Lower best (N,) with the k members of a class nearest to each point (by centre) that could
+    come closer; returns the points not yet certified for the class. tree: over the members'
+    centres; rad: (n + 1,) their radii, 0 appended for 'none found'; reach: the largest."""
+    p, n, unsure = pt.T, len(members), []
+    # Points go in order of best, so that each batch's common bound (a centre beyond best + reach
+    # cannot hold a winner) is tight for all of it.
     order = np.argsort(best, kind="stable")
-    unsure = []
-    for lo in range(0, len(p), _ROWS // k):
+    if np.isfinite(best).all():
+        # Points whose nearest centre lies beyond best + reach are done: most, for a class that
+        # is not around them. One nearest neighbour each says so cheaply.
+        near, _ = tree.query(p[order], k=1, distance_upper_bound=best.max() + reach)
+        order = order[near - reach < best[order]]
+    for lo in range(0, len(order), _ROWS // k):
         idx = order[lo:lo + _ROWS // k]
         dist, j = tree.query(p[idx], k=k, distance_upper_bound=best[idx].max() + reach)
         dist, j = dist.reshape(len(idx), k), j.reshape(len(idx), k)
-        # Where there is no best yet, the nearest centre's triangle gives one, so that the filter
-        # below (only candidates whose sphere comes closer than the best) skips most of the rest.
-        first = np.isinf(best[idx])
-        if first.any():
-            best[idx[first]] = _distances(pt, corners, idx[first], members[j[first, 0]])
-        live = dist < best[idx, None] + reach
-        live[first, 0] = False
+        lower = dist - rad[j]  # no point of member j is closer than this
+        # The lowest bound first: the best it gives lets the filter skip most of the others.
+        row, first = np.arange(len(idx)), np.argmin(lower, axis=1)
+        go = np.flatnonzero(lower[row, first] < best[idx])
+        best[idx[go]] = np.minimum(best[idx[go]], _distances(pt, corners, idx[go], members[j[go, first[go]]]))
+        live = lower < best[idx, None]
+        live[row, first] = False
         rows, cols = np.nonzero(live)
-        if rows.size:
-            got = np.full(live.shape, np.inf)
-            got[rows, cols] = _distances(pt, corners, idx[rows], members[j[rows, cols]])
-            best[idx] = np.minimum(best[idx], got.min(axis=1))
+        got = np.full(live.shape, np.inf)
+        got[rows, cols] = _distances(pt, corners, idx[rows], members[j[rows, cols]])
+        best[idx] = np.minimum(best[idx], got.min(axis=1))
         # Members not fetched have centres at least dist[:, -1] away (inf where fewer than k lie
         # within the bound), hence surfaces at least dist[:, -1] - reach away: done if >= best.
         if k < n:
-            unsure.append(idx[dist[:, -1] < best[idx] + reach])
-    # Round 2, for the rest: every member whose centre lies within best + reach, which includes
-    # every member that could come closer than best; batches of about _ROWS candidates.
-    rest = np.concatenate(unsure) if unsure else order[:0]
-    if rest.size == 0:
-        return
-    radius = best[rest] + reach
-    counts = tree.query_ball_point(p[rest], radius, return_length=True)
-    ends = np.searchsorted(np.cumsum(counts), np.arange(_ROWS, counts.sum() + _ROWS, _ROWS), side="right")
-    for lo, hi in zip(np.r_[0, ends[:-1]], np.maximum(ends, np.r_[0, ends[:-1]] + 1)):
-        if lo >= len(rest):
-            break
-        found = tree.query_ball_point(p[rest[lo:hi]], radius[lo:hi], return_sorted=False)
+            unsure.append(idx[dist[:, -1] - reach < best[idx]])
+    return np.concatenate(unsure) if unsure else order[:0]
+
+
+def _ball_round(tree: cKDTree, members: np.ndarray, rad: np.ndarray, reach: float, rest: np.ndarray,
+                pt: np.ndarray, corners: np.ndarray, centre: np.ndarray, best: np.ndarray) -> None:
+    """Lower best for points rest with every member whose centre lies within best + reach: a
+    superset of the members that could come closer than best. Batches of about _ROWS candidates."""
+    p = pt.T
+    ball = best[rest] + reach
+    counts = tree.query_ball_point(p[rest], ball, return_length=True)
+    rest, ball, counts = rest[counts > 0], ball[counts > 0], counts[counts > 0]
+    ends, lo = np.cumsum(counts), 0
+    while lo < len(rest):
+        hi = max(lo + 1, int(np.searchsorted(ends, ends[lo] - counts[lo] + _ROWS, side="right")))
+        found = tree.query_ball_point(p[rest[lo:hi]], ball[lo:hi], return_sorted=False)
         flat = np.fromiter(itertools.chain.from_iterable(found), np.intp, counts[lo:hi].sum())
         owner = np.repeat(rest[lo:hi], counts[lo:hi])
-        np.minimum.at(best, owner, _distances(pt, corners, owner, members[flat]))
+        gap = p[owner] - centre[members[flat]]
+        go = np.sqrt(np.einsum("ij,ij->i", gap, gap)) - rad[flat] < best[owner]
+        np.minimum.at(best, owner[go], _distances(pt, corners, owner[go], members[flat[go]]))
+        lo = hi
 
 
 def point_to_surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -291,14 +325,14 @@ def point_to_surface_distance(points: np.ndarray, vertices: np.ndarray, faces: n
     points: (N, 3); vertices: (V, 3); faces: (F, 3) int, F >= 1. Same units as the input.
 
     Why it is exact: every point of a triangle lies within its bounding sphere (centre = centroid,
-    radius r = farthest corner), so its distance to p is at least |p - centre| - r. Triangles are
-    split into size classes (and thin ones first cut into slices that cover them exactly). In
-    each class, a KD-tree over the centres gives the k nearest, whose exact distances lower the
-    best value; all other members have |p - centre| >= d_k (the k-th centre distance) and r <= R
-    (the class's largest radius), so none can come closer than best once d_k - R >= best. Points
-    not certified so fetch every member with |p - centre| <= best + R, a superset of those that
-    could come closer. The result is the minimum over ALL triangles of the exact point-triangle
-    distance, whatever the mix of sizes and shapes.
+    radius r = farthest corner), so its distance to p is at least |p - centre| - r. Thin triangles
+    are first cut into slices and large ones into similar pieces, which cover them (up to an ulp of
+    rounding of the new corners), so that the spheres fit; then all go into size classes. In each
+    class, a KD-tree over the centres gives the k nearest, whose exact distances lower the best
+    value; all other members have |p - centre| >= d_k (the k-th centre distance) and r <= R (the
+    class's largest radius), so none can come closer than best once d_k - R >= best. Points not
+    certified so then fetch every member with |p - centre| <= best + R, a superset of those that
+    could come closer. So the result is the minimum over ALL triangles of the exact distance.
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
@@ -312,21 +346,33 @@ def point_to_surface_distance(points: np.ndarray, vertices: np.ndarray, faces: n
     if len(p) == 0:
         return best
     corners = np.ascontiguousarray(np.ascontiguousarray(v.T)[:, f.T].transpose(1, 0, 2))  # (3, 3, F)
-    corners = np.ascontiguousarray(_slice_slivers(corners))
+    # Pieces cost time to build and save candidates per point: up to 2 per face + 4 per point, and
+    # 2M for slivers, whose uncut spheres can make every sliver a candidate for every point.
+    budget = 2 * len(f) + 4 * len(p)
+    corners = np.ascontiguousarray(_split_large(_slice_slivers(corners, max(budget, 1 << 21)), budget))
     centre = corners.mean(axis=0)
     radius = np.sqrt(((corners - centre) ** 2).sum(axis=1).max(axis=0))
     normal = np.cross(corners[1] - corners[0], corners[2] - corners[0], axis=0)
     area = 0.5 * np.sqrt(_dot(normal, normal))
     # |p - centre| and the radii carry rounding relative to the coordinates, not to the distances.
-    slack = 1e-12 * max(np.abs(p).max(), np.abs(corners).max())
-    pt, centre = np.ascontiguousarray(p.T), centre.T
-    for members in _size_classes(radius):
-        reach = float(radius[members].max()) + slack
-        # A point on the surface has about pi reach^2 * (centres per unit area) centres within
-        # reach, all of which it must fetch to be certified; 1.5x that certifies most in round 1.
+    radius += 1e-12 * max(np.abs(p).max(), np.abs(corners).max())
+    pt, centre = np.ascontiguousarray(p.T), np.ascontiguousarray(centre.T)
+    # All classes' nearest rounds run before any ball round, so that a point gets its best from
+    # every class before it fetches whole balls, whose size grows with that best.
+    classes = []
+    for members in _size_classes(radius, area):
+        tree = cKDTree(centre[members], balanced_tree=False)
+        rad, reach = np.append(radius[members], 0.0), float(radius[members].max())
+        # A point on the surface has about pi R^2 * (centres per unit area) centres within R, all
+        # of which it must fetch to be certified; 2.5x that certifies most in the nearest round
+        # (measured: fewer leave more points to the slower ball round, more cost every point).
         density = len(members) / max(float(area[members].sum()), 1e-300)
-        first_k = int(np.clip(np.ceil(1.5 * np.pi * reach**2 * density) + 2, 4, 64))
-        _search_class(pt, corners, centre, members, reach, first_k, best)
+        k = min(len(members), int(np.clip(np.ceil(2.5 * np.pi * reach**2 * density) + 2, 4, 64)))
+        rest = _nearest_round(tree, k, members, rad, reach, pt, corners, best)
+        classes.append((tree, members, rad, reach, rest))
+    for tree, members, rad, reach, rest in classes:
+        if rest.size:
+            _ball_round(tree, members, rad, reach, rest, pt, corners, centre, best)
     return best
 
 
