@@ -59,9 +59,11 @@ class TorchBackend:
         return self.bundle.text.encode(prompts).to(self.dtype)
 
     def initial_noise(self, shape: tuple[int, ...], seed: int) -> torch.Tensor:
-        # Drawn on the CPU from a seeded generator, so a seed gives the same start on every device.
-        g = torch.Generator("cpu").manual_seed(int(seed))
-        return torch.randn(shape, generator=g, dtype=torch.float32).to(self.device, self.dtype)
+        # Drawn by numpy (runtime/noise.py), so a seed gives the same start on every device and on
+        # the ONNX backend, which has no torch to draw with.
+        from gimdiff_cli.runtime.noise import initial_noise
+
+        return torch.from_numpy(initial_noise(shape, seed)).to(self.device, self.dtype)
 
     def attach_style(self, ip_adapter: Path, style_image: Path, scale: float = 1.0,
                      image_encoder: Path | None = None) -> torch.Tensor:
