@@ -23,6 +23,7 @@ COMMANDS = {
     "info": "gimdiff_cli.cli.info:info",
     "init-model": "gimdiff_cli.cli.init_model:init_model",
     "render": "gimdiff_cli.cli.render:render",
+    "train": "gimdiff_cli.cli.train:train",
 }
 
 # Exit codes: 0 ok, 1 bad input (one line on stderr), 2 bad usage (click), 3 internal error.

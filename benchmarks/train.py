@@ -1,0 +1,169 @@
+"""Training throughput: samples/s per stage on the CPU (configs/tiny.yaml) and the SD-size pair on CUDA.
+
+    python benchmarks/train.py [--steps 40] [--gpu-resolution 256] [--gpu-batch 6] [--gpu-config sd21|small]
+
+1. CPU, one thread: every stage of configs/tiny.yaml through the real loop (`train`: data loading,
+   frozen encoders, forward, backward, AdamW, EMA) on the sample data the repository makes, logged
+   in blocks of steps/4; the first block (warm-up) is left out and the best of the others is
+   reported (the least disturbed by the rest of the machine, as in _common.best_of).
+2. With CUDA: one pair-stage step as `train` runs it (stages.prepare + PairObjective + AdamW,
+   bf16 autocast): the SD 2.1 UNet config (random weights, no download) as base and geometry
+   clone, SD VAE encoders for albedo and geometry, an SD 2.x-shaped CLIP text encoder; batch 6 per
+   GPU (the paper's 48 over 8) at 256 px. Prints samples/s and peak memory, and the estimate of the
+   paper's schedule from them. `--gpu-config small --device cpu` runs the same code path on a
+   scaled-down model, to check it without a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _common import machine, table  # noqa: E402
+
+import torch  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SD21_UNET = dict(
+    sample_size=96, in_channels=4, out_channels=4, layers_per_block=2, block_out_channels=(320, 640, 1280, 1280),
+    down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
+    up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3, cross_attention_dim=1024,
+    attention_head_dim=(5, 10, 20, 20), use_linear_projection=True, upcast_attention=True,
+)
+SD21_VAE = dict(block_out_channels=(128, 256, 512, 512), down_block_types=("DownEncoderBlock2D",) * 4,
+                up_block_types=("UpDecoderBlock2D",) * 4, layers_per_block=2, latent_channels=4, sample_size=768)
+SD21_TEXT = dict(hidden_size=1024, intermediate_size=4096, num_attention_heads=16, num_hidden_layers=23,
+                 max_position_embeddings=77, vocab_size=49408, hidden_act="gelu", projection_dim=512)
+SMALL_UNET = dict(SD21_UNET, block_out_channels=(32, 64, 64, 64), attention_head_dim=(1, 2, 2, 2),
+                  cross_attention_dim=64, norm_num_groups=16)
+SMALL_VAE = dict(SD21_VAE, block_out_channels=(16, 16, 32, 32), norm_num_groups=16)
+SMALL_TEXT = dict(SD21_TEXT, hidden_size=64, intermediate_size=128, num_attention_heads=4, num_hidden_layers=2)
+# The paper's schedule (section 3.4): (resolution, steps, global batch), on 8 A100s.
+PAPER = ((256, 250_000, 48), (768, 100_000, 8))
+
+
+def cpu_stages(steps: int) -> list[list]:
+    from gimdiff_cli.train.config import load_config
+    from gimdiff_cli.train.loop import train
+    from gimdiff_cli.train.sample_data import make_sample_data
+
+    torch.set_num_threads(1)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        data = make_sample_data(Path(tmp) / "sample")
+        cfg = load_config(REPO / "configs" / "tiny.yaml", [
+            f"data.path={data['gims']}", f"base.path={data['tiny_sd']}", f"stages.*.steps={steps}",
+            f"log_every={steps // 4}", f"checkpoint_every={10 * steps}", "validation=null"])
+        train(cfg, Path(tmp) / "run")
+        rows = [json.loads(line) for line in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
+    for i, stage in enumerate(cfg.stages):
+        mine = [r for r in rows if r["stage"] == i][1:]  # the first block warms up
+        sps = max(r["samples_per_s"] for r in mine)
+        out.append([stage.kind, stage.resolution, stage.batch_size, f"{sps:.1f}", f"{1000 * stage.batch_size / sps:.0f}"])
+    return out
+
+
+def gpu_pair(config: str, resolution: int, batch: int, steps: int, device: str, checkpointing: bool) -> dict:
+    """Samples/s and peak memory of the pair stage's step at SD 2.1 size (random weights)."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    from gimdiff_cli.models.geometry_vae import make_geometry_vae
+    from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.text import CLIPText
+    from gimdiff_cli.sampling.schedule import Schedule
+    from gimdiff_cli.train import stages
+    from gimdiff_cli.train.tiny_base import write_tiny_tokenizer
+
+    unet_cfg, vae_cfg, text_cfg = (SD21_UNET, SD21_VAE, SD21_TEXT) if config == "sd21" else (SMALL_UNET, SMALL_VAE, SMALL_TEXT)
+    dev = torch.device(device)
+    with tempfile.TemporaryDirectory() as tmp:
+        tokenizer = CLIPTokenizer.from_pretrained(str(write_tiny_tokenizer(Path(tmp))), local_files_only=True)
+    tokenizer.model_max_length = 77
+    albedo_vae = AutoencoderKL(**vae_cfg)
+    geometry_vae = make_geometry_vae(dict(albedo_vae.config), geometry_channels=4, latent_channels=4)
+    pair = CollaborativeUNet.from_base(UNet2DConditionModel(**unet_cfg), geometry_channels=4)
+    text = CLIPText(CLIPTextModel(CLIPTextConfig(**text_cfg)), tokenizer)
+    models = stages.Models(pair=pair.to(dev), albedo_vae=albedo_vae.to(dev), geometry_vae=geometry_vae.to(dev),
+                           text=CLIPText(text.model.to(dev), tokenizer),
+                           schedule=Schedule.from_config({"rescale_betas_zero_snr": True, "prediction_type": "v_prediction",
+                                                          "beta_schedule": "scaled_linear", "beta_start": 0.00085,
+                                                          "beta_end": 0.012}),
+                           index={}, scheduler_config={}, bundle=Path("."), azimuth="cossin")
+    objective = stages.objective("pair", models)
+    stages.set_gradient_checkpointing("pair", models, checkpointing)
+    params = [p for p in objective.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=3e-5, weight_decay=0.01)
+    autocast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dev.type == "cuda")
+    g = torch.Generator().manual_seed(0)
+    batch_data = {"geometry": torch.rand(batch, 5, resolution, resolution, generator=g) * 2 - 1,
+                  "albedo": torch.rand(batch, 3, resolution, resolution, generator=g) * 2 - 1,
+                  "caption": ["a wooden chair with a red cushion"] * batch, "seed": list(range(batch)),
+                  "timestep": torch.randint(0, 1000, (batch,), generator=g)}
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+
+    def step():
+        with autocast:
+            loss, _ = objective(**stages.prepare("pair", models, batch_data, dev))
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    for _ in range(2):
+        step()
+    sync()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    sync()
+    seconds = (time.perf_counter() - t) / steps
+    peak = torch.cuda.max_memory_allocated() / 2**30 if dev.type == "cuda" else float("nan")
+    return {"config": config, "resolution": resolution, "batch": batch, "s_per_step": seconds,
+            "samples_per_s": batch / seconds, "peak_gib": peak, "trainable_m": sum(p.numel() for p in params) / 1e6,
+            "checkpointing": checkpointing}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=40, help="steps per stage on the CPU")
+    ap.add_argument("--gpu-steps", type=int, default=10)
+    ap.add_argument("--gpu-resolution", type=int, default=256)
+    ap.add_argument("--gpu-batch", type=int, default=6)
+    ap.add_argument("--gpu-config", choices=["sd21", "small"], default="sd21")
+    ap.add_argument("--gradient-checkpointing", action="store_true")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "none",
+                    help="device of the pair benchmark (none: skip it)")
+    ap.add_argument("--skip-cpu", action="store_true")
+    args = ap.parse_args()
+    print(f"machine: {machine()}; torch {torch.__version__}\n")
+    if not args.skip_cpu:
+        print("CPU, one thread, configs/tiny.yaml stages (sample data, 64 px GIMs pooled to 32 px):\n")
+        print(table(["stage", "px", "batch", "samples/s", "ms/step"], cpu_stages(args.steps)))
+    if args.device == "none":
+        print("\nno CUDA device: the SD-size pair benchmark was not run")
+        return
+    r = gpu_pair(args.gpu_config, args.gpu_resolution, args.gpu_batch, args.gpu_steps, args.device,
+                 args.gradient_checkpointing)
+    name = torch.cuda.get_device_name() if args.device.startswith("cuda") else args.device
+    print(f"\n{name}: pair stage, {r['config']} ({r['trainable_m']:.0f}M trained), {r['resolution']} px, "
+          f"batch {r['batch']}, bf16 autocast, checkpointing {r['checkpointing']}\n")
+    print(table(["s/step", "samples/s", "peak GiB"], [[f"{r['s_per_step']:.3f}", f"{r['samples_per_s']:.1f}",
+                                                     f"{r['peak_gib']:.1f}"]]))
+    if args.gpu_config == "sd21" and args.gpu_resolution == 256:
+        steps, batch = PAPER[0][1], PAPER[0][2]
+        hours = steps * batch / (8 * r["samples_per_s"]) / 3600
+        print(f"\npaper stage 1 (256 px, {steps:,} steps x batch {batch}) on 8 of these GPUs at perfect scaling: "
+              f"{hours:.0f} h; stage 2 (768 px) needs its own run: --gpu-resolution 768 --gpu-batch 1 "
+              "--gradient-checkpointing")
+
+
+if __name__ == "__main__":
+    main()

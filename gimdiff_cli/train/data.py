@@ -1,0 +1,236 @@
+"""Training data: GIMs from a `convert` folder, chart-aware resampling, and a stateless sample order.
+
+| array (one sample)  | shape          | dtype   | content                                                        |
+|---------------------|----------------|---------|----------------------------------------------------------------|
+| `geometry`          | (C + 1, r, r)  | float32 | model-space positions (`to_model_space`, C = 4 for cossin), then the mask as +-1 |
+| `albedo`            | (3, r, r)      | float32 | sRGB albedo mapped from 0..255 to [-1, 1]                       |
+| `caption`           | str            |         | one of the object's captions, or "" (no captions, or dropped)   |
+| `seed`              | int            |         | seeds this sample's noise (VAE posterior draws, diffusion noise) |
+| `timestep`          | int            |         | its diffusion timestep, uniform in [0, T)                       |
+
+**The order is a pure function of (seed, stage, position).** Epoch e of stage s visits the objects
+in the permutation `default_rng([seed, s, e]).permutation(n)`; the epochs are concatenated into
+one global stream, optimiser step k takes the positions [k B, (k + 1) B) (B the global batch),
+and rank r of W takes the r-th contiguous slice of W, split into grad_accum micro-batches. Every
+random choice of a sample (rotation, caption, dropout, timestep, noise seed) is drawn from
+`default_rng([seed, s, position])`. So each sample is seen once per epoch across all ranks, no rank
+repeats another's samples, a resumed run needs no data state at all, and the samples of a step are
+the same whatever the number of processes or accumulation steps.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from gimdiff_cli.errors import InputError
+from gimdiff_cli.gim import load_gim, to_model_space
+
+
+@dataclass(frozen=True)
+class Item:
+    """One training object: its GIM file and its captions (possibly none)."""
+
+    path: Path
+    captions: tuple[str, ...]
+
+
+def read_items(folder: str | Path) -> list[Item]:
+    """The objects a `gimdiff convert DIR -o OUTDIR` folder holds (the last `ok` row per source)."""
+    from gimdiff_cli.convert.batch import MANIFEST, read_manifest
+
+    folder = Path(folder)
+    if not (folder / MANIFEST).is_file():
+        raise InputError(f"{folder / MANIFEST}: missing (data.path must be a `gimdiff convert DIR -o OUTDIR` folder)")
+    items = []
+    for source, row in sorted(read_manifest(folder).items()):
+        if row.get("status") != "ok":
+            continue
+        # The folder layout first (the folder may have moved since), then the path the row names.
+        path = folder / Path(source).with_suffix(".npz")
+        if not path.is_file() and row.get("output") and Path(row["output"]).is_file():
+            path = Path(row["output"])
+        if not path.is_file():
+            raise InputError(f"{folder / MANIFEST}: {source} is 'ok' but {path} is missing")
+        caps = row.get("captions") or []
+        if not isinstance(caps, list) or not all(isinstance(c, str) for c in caps):
+            raise InputError(f"{folder / MANIFEST}: {source} has captions {json.dumps(caps)[:80]}, want a list of strings")
+        items.append(Item(path, tuple(caps)))
+    if not items:
+        raise InputError(f"{folder / MANIFEST}: no object converted successfully (no 'ok' row)")
+    return items
+
+
+# -- resampling and augmentation (numpy, pure) -------------------------------------------------
+
+
+def resample_gim(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray, albedo: np.ndarray,
+                 size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H, W, 3) xyz, (H, W) mask, (H, W) chart, (H, W, 3) albedo -> the same at size x size.
+
+    Positions are never averaged across charts. An integer downscale pools each f x f block
+    chart-aware: the block's most frequent chart wins, the output pixel is valid when that chart
+    covers at least half the block, and its position and albedo are the means over that chart's
+    pixels only. Any other ratio (and every upscale) takes the nearest pixel, the pixel centres
+    mapped exactly. Returns float32 xyz (0 outside), bool mask, uint8 albedo.
+    """
+    h, w = mask.shape
+    if (h, w) == (size, size):
+        return xyz, mask, albedo
+    if h == w and h % size == 0:
+        return _pool(xyz, mask, chart, albedo, h // size)
+    rows = ((np.arange(size) + 0.5) * h / size).astype(np.int64)
+    cols = ((np.arange(size) + 0.5) * w / size).astype(np.int64)
+    m = mask[np.ix_(rows, cols)]
+    p = xyz[np.ix_(rows, cols)].astype(np.float32)
+    p[~m] = 0.0
+    return p, m, albedo[np.ix_(rows, cols)]
+
+
+def _pool(xyz, mask, chart, albedo, f: int):
+    s = mask.shape[0] // f
+
+    def blocks(a):  # (H, W, ...) -> (s, s, f*f, ...)
+        return a.reshape(s, f, s, f, *a.shape[2:]).swapaxes(1, 2).reshape(s, s, f * f, *a.shape[2:])
+
+    ids = np.where(mask, chart, -1).astype(np.int64)
+    b = blocks(ids)
+    count = ((b[..., :, None] == b[..., None, :]).sum(-1)) * (b >= 0)  # (s, s, f*f): votes for each pixel's chart
+    best = np.take_along_axis(b, count.argmax(-1)[..., None], -1)[..., 0]
+    win = (b == best[..., None]) & (best[..., None] >= 0)  # (s, s, f*f): the winning chart's pixels
+    n = win.sum(-1)
+    valid = n * 2 >= f * f
+    wt = win[..., None].astype(np.float64)
+    xyz_out = (blocks(xyz.astype(np.float64)) * wt).sum(2) / np.maximum(n, 1)[..., None]
+    xyz_out[~valid] = 0.0
+    alb = blocks(albedo.astype(np.float64))
+    alb_out = np.where(valid[..., None], (alb * wt).sum(2) / np.maximum(n, 1)[..., None], alb.mean(2))
+    return xyz_out.astype(np.float32), valid, np.round(alb_out).astype(np.uint8)
+
+
+def sample_arrays(path: Path, resolution: int, rotation: int, azimuth: str) -> tuple[np.ndarray, np.ndarray]:
+    """One GIM file -> (geometry (C + 1, r, r), albedo (3, r, r)) float32, rotated by `rotation`
+    quarter turns on the image axes (the same for both: they stay pixel-aligned)."""
+    gim = load_gim(path)
+    xyz, mask, albedo = resample_gim(gim.xyz, gim.mask, gim.chart, gim.albedo, resolution)
+    pos = to_model_space(xyz, mask, azimuth)
+    geometry = np.concatenate([pos, np.where(mask, 1.0, -1.0).astype(np.float32)[..., None]], -1)
+    k = int(rotation) % 4
+    geometry, albedo = np.rot90(geometry, k, axes=(0, 1)), np.rot90(albedo, k, axes=(0, 1))
+    return (np.ascontiguousarray(geometry.transpose(2, 0, 1), dtype=np.float32),
+            np.ascontiguousarray(albedo.transpose(2, 0, 1), dtype=np.float32) / 127.5 - 1.0)
+
+
+# -- the stateless order --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """What one position of the stream draws: which object and how it is augmented."""
+
+    index: int
+    rotation: int  # quarter turns
+    caption: str
+    seed: int
+    timestep: int
+
+
+@dataclass(frozen=True)
+class SampleStream:
+    """The global sample stream of one stage (module docstring)."""
+
+    items: tuple[Item, ...]
+    seed: int
+    stage: int
+    rotations: tuple[int, ...] = (0, 90, 180, 270)
+    caption_dropout: float = 0.1
+    num_train_timesteps: int = 1000
+
+    def order(self, epoch: int) -> np.ndarray:
+        return _order(self.seed, self.stage, epoch, len(self.items))
+
+    def spec(self, position: int) -> SampleSpec:
+        n = len(self.items)
+        index = int(self.order(position // n)[position % n])
+        rng = np.random.default_rng([self.seed, self.stage, position, 1])
+        rotation = int(self.rotations[rng.integers(len(self.rotations))]) // 90
+        caps = self.items[index].captions
+        pick = int(rng.integers(max(len(caps), 1)))
+        drop = rng.random() < self.caption_dropout
+        timestep = int(rng.integers(self.num_train_timesteps))
+        seed = int(rng.integers(2**62))
+        caption = "" if drop or not caps else caps[pick]
+        return SampleSpec(index, rotation, caption, seed, timestep)
+
+    def micro_batch(self, step: int, micro: int, rank: int, world: int, grad_accum: int, batch_size: int) -> list[SampleSpec]:
+        """The samples of micro-batch `micro` of optimiser step `step` on `rank`."""
+        per_rank = batch_size // world
+        size = per_rank // grad_accum
+        start = step * batch_size + rank * per_rank + micro * size
+        return [self.spec(q) for q in range(start, start + size)]
+
+
+@lru_cache(maxsize=4)
+def _order(seed: int, stage: int, epoch: int, n: int) -> np.ndarray:
+    return np.random.default_rng([seed, stage, epoch]).permutation(n)
+
+
+def micro_batch_size(batch_size: int, world: int, grad_accum: int, where: str = "stage") -> int:
+    """batch_size / (world x grad_accum), or InputError when it does not divide."""
+    if batch_size % (world * grad_accum):
+        raise InputError(f"{where}: batch_size {batch_size} does not divide into {world} process(es) x "
+                         f"grad_accum {grad_accum}")
+    return batch_size // (world * grad_accum)
+
+
+class GIMDataset:
+    """Map-style dataset keyed by SampleSpec (a torch DataLoader's batch_sampler yields lists of them)."""
+
+    def __init__(self, stream: SampleStream, resolution: int, azimuth: str):
+        self.stream, self.resolution, self.azimuth = stream, int(resolution), azimuth
+
+    def __getitem__(self, spec: SampleSpec) -> dict:
+        geometry, albedo = sample_arrays(self.stream.items[spec.index].path, self.resolution, spec.rotation, self.azimuth)
+        return {"geometry": geometry, "albedo": albedo, "caption": spec.caption, "seed": spec.seed,
+                "timestep": spec.timestep}
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack samples into a batch: tensors for arrays and numbers, a list for captions."""
+    import torch
+
+    return {"geometry": torch.from_numpy(np.stack([s["geometry"] for s in samples])),
+            "albedo": torch.from_numpy(np.stack([s["albedo"] for s in samples])),
+            "caption": [s["caption"] for s in samples],
+            "seed": [s["seed"] for s in samples],
+            "timestep": torch.tensor([s["timestep"] for s in samples], dtype=torch.long)}
+
+
+def micro_batches(stream: SampleStream, resolution: int, azimuth: str, *, start_step: int, steps: int, rank: int,
+                  world: int, grad_accum: int, batch_size: int, num_workers: int = 0):
+    """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order."""
+    from torch.utils.data import DataLoader
+
+    keys = ([stream.micro_batch(k, j, rank, world, grad_accum, batch_size) for j in range(grad_accum)]
+            for k in range(start_step, steps))
+    sampler = _Flatten(keys, (steps - start_step) * grad_accum)
+    return DataLoader(GIMDataset(stream, resolution, azimuth), batch_sampler=sampler, collate_fn=collate,
+                      num_workers=num_workers)
+
+
+class _Flatten:
+    """A batch sampler over a lazily built list of lists of specs (DataLoader wants len and iter)."""
+
+    def __init__(self, groups, length: int):
+        self.groups, self.length = groups, length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __iter__(self):
+        for group in self.groups:
+            yield from group

@@ -1,0 +1,303 @@
+"""`train(cfg, run_dir)`: the training loop, readable in one sitting (docs/training.md).
+
+Under torchrun (RANK / LOCAL_RANK / WORLD_SIZE set) every process runs this same function: DDP
+over NCCL on CUDA or gloo on the CPU, each rank on its own slice of every batch (data.py), rank 0
+alone writing metrics, checkpoints and the bundle. Per stage: an objective (stages.py), AdamW, a
+warmup + constant/cosine learning rate that is a pure function of the step, gradient accumulation
+(DDP syncs only on the last micro-batch), bf16 autocast, global-norm clipping, an EMA of the
+trained weights that replaces them when the stage ends. All randomness is derived from (seed,
+stage, sample position), so a run resumed from a checkpoint continues exactly as it would have.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from gimdiff_cli.errors import InputError
+from gimdiff_cli.train import checkpoint as ckpt
+from gimdiff_cli.train import stages
+from gimdiff_cli.train.config import StageConfig, TrainConfig, differences
+from gimdiff_cli.train.data import SampleStream, micro_batch_size, micro_batches, read_items
+
+METRICS = "metrics.jsonl"
+
+
+class Dist:
+    """The process group as torchrun describes it in the environment (a single process otherwise)."""
+
+    def __init__(self, device_kind: str):
+        self.rank = int(os.environ.get("RANK", 0))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", 0))
+        self.world = int(os.environ.get("WORLD_SIZE", 1))
+        cuda = device_kind == "cuda" or (device_kind == "auto" and torch.cuda.is_available())
+        if device_kind == "cuda" and not torch.cuda.is_available():
+            raise InputError("device: cuda, but no CUDA device is available")
+        self.device = torch.device(f"cuda:{self.local_rank}" if cuda else "cpu")
+        if cuda:
+            torch.cuda.set_device(self.device)
+        if self.world > 1 and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group("nccl" if cuda else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+    def sum(self, t: torch.Tensor) -> torch.Tensor:
+        if self.world > 1:
+            torch.distributed.all_reduce(t)
+        return t
+
+    def gather(self, obj) -> list:
+        if self.world == 1:
+            return [obj]
+        out = [None] * self.world
+        torch.distributed.all_gather_object(out, obj)
+        return out
+
+    def close(self) -> None:
+        if self.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+class EMA:
+    """Exponential moving average of parameters, decay warmed up as min(decay, (1 + n) / (10 + n))."""
+
+    def __init__(self, named: list[tuple[str, torch.nn.Parameter]], decay: float):
+        self.names = [n for n, _ in named]
+        self.params = [p for _, p in named]
+        self.shadow = [p.detach().clone() for p in self.params]
+        self.decay, self.updates = decay, 0
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        torch._foreach_lerp_(self.shadow, [p.detach() for p in self.params], 1.0 - d)
+
+    @torch.no_grad()
+    def copy_to_params(self) -> None:
+        for s, p in zip(self.shadow, self.params):
+            p.copy_(s)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "shadow": dict(zip(self.names, self.shadow))}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.updates = int(state["updates"])
+        for s, name in zip(self.shadow, self.names):
+            s.copy_(state["shadow"][name])
+
+
+def lr_at(stage: StageConfig, step: int) -> float:
+    """Linear warmup over `warmup` steps, then constant or cosine down to 10% at the stage's end."""
+    if step < stage.warmup:
+        return stage.lr * (step + 1) / (stage.warmup + 1)
+    if stage.lr_schedule == "constant":
+        return stage.lr
+    progress = (step - stage.warmup) / max(1, stage.steps - stage.warmup)
+    return stage.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def train(cfg: TrainConfig, run_dir: str | os.PathLike, *, resume: bool = False,
+          callback: Callable[[dict], None] | None = None) -> Path:
+    """Run every stage of `cfg` into `run_dir`; returns RUN_DIR/model (the trained bundle).
+
+    `callback(event)` (rank 0 only) gets dicts with "type": "message" (text), "start" (step,
+    total_steps), "step" (step, total_steps, stage, kind, loss: the last logged), "log" (the
+    metrics row), "checkpoint" (path), "done" (model).
+    """
+    dist = Dist(cfg.device)
+    emit = callback if (callback and dist.main) else (lambda event: None)
+    try:
+        return _train(cfg, Path(run_dir), resume, emit, dist)
+    finally:
+        dist.close()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> Path:
+    if dist.device.type == "cuda":
+        torch.set_float32_matmul_precision("high")  # TF32 for the float32 parts
+    if not resume and ckpt.latest_checkpoint(run_dir) is not None:
+        raise InputError(f"{run_dir}: already holds checkpoints; pass --resume to continue, or choose another --output")
+    items = read_items(cfg.data.path)
+    latest = ckpt.latest_checkpoint(run_dir) if resume else None
+    dist.barrier()  # every rank has looked before rank 0 writes anything
+    if dist.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.remove_temporaries(run_dir)
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    bundle = stages.start_bundle(Path(cfg.base.path), run_dir, dist.main, dist.barrier,
+                                 cfg.base.geometry_cross_attention, cfg.seed)
+    models = stages.open_models(bundle, dist.device)
+    kinds = [s.kind for s in cfg.stages]
+    stage_i, stage_step, state = 0, 0, None
+    if latest is not None:
+        weights, state = ckpt.load_checkpoint(latest)
+        if [s["kind"] for s in state["config"]["stages"]][: state["stage"] + 1] != kinds[: state["stage"] + 1]:
+            raise InputError(f"{latest}: the run's stages were {[s['kind'] for s in state['config']['stages']]}, "
+                             f"the config now has {kinds}: resume with the run's stages")
+        stages.load_mutable_weights(models, weights, str(latest))
+        models.geometry_vae.register_to_config(**state["geometry_vae"])
+        ckpt.set_rng_state(state["rng"])
+        stage_i, stage_step = state["stage"], state["stage_step"]
+        if state["stage_done"]:
+            stage_i, stage_step, state = stage_i + 1, 0, None
+        emit({"type": "message", "text": f"resuming from {latest} (step {ckpt.step_of(latest)})"})
+        changed = differences(state["config"], cfg.to_dict())
+        if changed:
+            emit({"type": "message", "text": f"warning: the config differs from the checkpoint's in {', '.join(changed)}"})
+    elif resume:
+        emit({"type": "message", "text": f"{run_dir}: no checkpoint yet, starting from step 0"})
+    if dist.main:
+        ckpt.truncate_rows(run_dir / METRICS, ckpt.step_of(latest) if latest else 0)
+    offsets = [sum(s.steps for s in cfg.stages[:i]) for i in range(len(cfg.stages))]
+    emit({"type": "start", "step": (offsets[stage_i] if stage_i < len(kinds) else cfg.total_steps) + stage_step,
+          "total_steps": cfg.total_steps})
+    for i in range(stage_i, len(cfg.stages)):
+        _run_stage(cfg, i, offsets[i], models, items, run_dir, dist, emit, stage_step if i == stage_i else 0,
+                   state if i == stage_i else None)
+    model_dir = run_dir / "model"
+    if dist.main:
+        ckpt.write_bundle(model_dir, models, cfg.stages, cfg.seed)
+    dist.barrier()
+    emit({"type": "done", "model": str(model_dir)})
+    return model_dir
+
+
+def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, items, run_dir: Path, dist: Dist,
+               emit, start: int, state: dict | None) -> None:
+    stage = cfg.stages[i]
+    micro = micro_batch_size(stage.batch_size, dist.world, stage.grad_accum, f"stages.{i}")
+    factor = 2 ** (len(models.geometry_vae.config.block_out_channels) - 1)
+    if stage.resolution % factor:
+        raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
+    objective = stages.objective(stage.kind, models)
+    stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
+    named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
+    params = [p for _, p in named]
+    optimizer = torch.optim.AdamW(params, lr=stage.lr, betas=(0.9, 0.999), weight_decay=stage.weight_decay)
+    ema = EMA(named, cfg.ema.decay) if cfg.ema.enabled else None
+    if state is not None:
+        if state["param_names"] != [n for n, _ in named]:
+            raise InputError(f"{run_dir}: the checkpoint's parameters do not match stage {i} ({stage.kind})")
+        optimizer.load_state_dict(state["optimizer"])
+        if ema is not None and state["ema"] is not None:
+            ema.load_state_dict(state["ema"])
+    model = torch.compile(objective) if cfg.compile else objective
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+        DDP._set_params_and_buffers_to_ignore_for_model(model, frozen)  # no broadcast of the frozen base
+        model = DDP(model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+    autocast = torch.autocast(dist.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+    stream = SampleStream(tuple(items), cfg.seed, i, cfg.data.rotations, cfg.caption_dropout,
+                          models.schedule.num_train_timesteps)
+    loader = micro_batches(stream, stage.resolution, models.azimuth, start_step=start, steps=stage.steps,
+                           rank=dist.rank, world=dist.world, grad_accum=stage.grad_accum,
+                           batch_size=stage.batch_size, num_workers=cfg.data.num_workers)
+    batches = iter(loader)
+    parts = stages.PARTS[stage.kind]
+    # Sums since the last metrics row: loss, parts, grad norm, steps (saved in checkpoints, so that a
+    # resumed run writes the same rows).
+    acc = torch.zeros(len(parts) + 3, dtype=torch.float64, device=dist.device)
+    if state is not None and dist.main:
+        acc += state["log_sums"].to(dist.device)
+    last_loss, t_log, n_log = None, time.perf_counter(), 0
+    emit({"type": "message", "text": f"stage {i} ({stage.kind}): steps {start}..{stage.steps} at "
+          f"{stage.resolution} px, batch {stage.batch_size} ({dist.world} x {stage.grad_accum} x {micro})"})
+    for step in range(start, stage.steps):
+        lr = lr_at(stage, step)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        for j in range(stage.grad_accum):
+            sync = j == stage.grad_accum - 1 or dist.world == 1
+            with (contextlib.nullcontext() if sync else model.no_sync()), autocast:
+                inputs = stages.prepare(stage.kind, models, next(batches), dist.device)
+                loss, part = model(**inputs)
+            (loss / stage.grad_accum).backward()
+            acc[0] += loss.detach().double() / stage.grad_accum
+            for k, name in enumerate(parts):
+                acc[1 + k] += part[name].double() / stage.grad_accum
+        norm = torch.nn.utils.clip_grad_norm_(params, stage.grad_clip if stage.grad_clip > 0 else float("inf"))
+        acc[-2] += norm.double()
+        acc[-1] += 1
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        if ema is not None:
+            ema.update()
+        n_log += 1
+        g = offset + step + 1
+        last_step = step + 1 == stage.steps
+        if g % cfg.log_every == 0 or last_step:
+            total = dist.sum(acc.clone()).tolist()
+            n = total[-1]  # steps x ranks
+            elapsed = time.perf_counter() - t_log
+            row = {"step": g, "stage": i, "kind": stage.kind, "stage_step": step + 1, "loss": total[0] / n,
+                   "lr": lr, "samples_per_s": stage.batch_size * n_log / elapsed,
+                   **{name: total[1 + k] / n for k, name in enumerate(parts)},
+                   "grad_norm": total[-2] / n, "time": time.time()}
+            last_loss = row["loss"]
+            acc.zero_()
+            n_log, t_log = 0, time.perf_counter()
+            if dist.main:
+                ckpt.append_row(run_dir / METRICS, row)
+            emit({"type": "log", "row": row})
+        if cfg.validation and stage.kind == "pair" and dist.main and (g % cfg.validation.every == 0 or last_step):
+            v = cfg.validation
+            files = stages.sample_validation(models, v.prompts, run_dir / "validation" / f"step_{g:08d}",
+                                             stage.resolution, v.steps, v.guidance)
+            ckpt.append_row(run_dir / "validation.jsonl", {"step": g, "prompts": list(v.prompts), "files": files})
+            objective.train()
+        if g % cfg.checkpoint_every == 0 and not last_step:
+            _checkpoint(cfg, models, run_dir, dist, emit, g, i, step + 1, False, optimizer, ema, named, acc)
+        emit({"type": "step", "step": g, "total_steps": cfg.total_steps, "stage": i, "kind": stage.kind,
+              "loss": last_loss})
+    # End of stage: the average replaces the weights, a VAE measures its latent scale, checkpoint.
+    del batches, loader
+    if ema is not None:
+        ema.copy_to_params()
+    stages.set_gradient_checkpointing(stage.kind, models, False)
+    models.freeze_all()
+    if stage.kind == "vae":
+        stats = stages.latent_statistics(models, items, cfg.seed, i, stage.resolution, micro, dist.rank, dist.world)
+        mean, scale = stages.set_latent_scale(models.geometry_vae, dist.sum(stats))
+        emit({"type": "message", "text": f"geometry latents: shift_factor {mean:.4f}, scaling_factor {scale:.4f}"})
+    _checkpoint(cfg, models, run_dir, dist, emit, offset + stage.steps, i, stage.steps, True, None, None, named,
+                torch.zeros_like(acc))
+
+
+def _checkpoint(cfg, models, run_dir, dist, emit, step, stage_i, stage_step, done, optimizer, ema, named,
+                log_sums) -> None:
+    prints = dist.gather(ckpt.fingerprint([p for _, p in named]))  # every rank takes part
+    log_sums = dist.sum(log_sums.clone()).cpu()
+    if len(set(prints)) > 1:
+        raise RuntimeError(f"step {step}: the ranks' weights differ (fingerprints {prints}): training diverged")
+    if dist.main:
+        vae = models.geometry_vae.config
+        state = {"step": step, "stage": stage_i, "stage_step": stage_step, "stage_done": done,
+                 "param_names": [n for n, _ in named], "optimizer": optimizer.state_dict() if optimizer else None,
+                 "ema": ema.state_dict() if ema else None, "rng": ckpt.rng_state(), "log_sums": log_sums,
+                 "lr_schedule": {"kind": cfg.stages[stage_i].lr_schedule, "lr": lr_at(cfg.stages[stage_i], max(stage_step - 1, 0))},
+                 "geometry_vae": {"scaling_factor": float(vae.scaling_factor), "shift_factor": vae.get("shift_factor")},
+                 "config": cfg.to_dict(), "start_bundle": str(models.bundle), "world_size": dist.world}
+        meta = {"stage": stage_i, "kind": cfg.stages[stage_i].kind, "stage_step": stage_step, "stage_done": done,
+                "fingerprints": prints, "start_bundle": str(models.bundle), "config": cfg.to_dict()}
+        path = ckpt.save_checkpoint(run_dir, step, stages.mutable_weights(models, [s.kind for s in cfg.stages]),
+                                    state, meta, keep=cfg.keep_checkpoints)
+        emit({"type": "checkpoint", "path": str(path)})
+    dist.barrier()
+
+

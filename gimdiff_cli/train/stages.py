@@ -1,0 +1,297 @@
+"""The three training stages: what each trains, its inputs, its loss, and what it does at its end.
+
+| stage  | trained (checkpoint prefixes)          | frozen                          | loss |
+|--------|----------------------------------------|---------------------------------|------|
+| `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
+| `pair` | `pair.geometry`, `pair.communication`  | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed |
+| `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
+
+Each stage is an `nn.Module` objective (what DDP wraps) whose `forward(**inputs)` returns
+`(loss, parts)`; `prepare` builds the inputs under `no_grad` from a collated batch: the frozen
+encoders (text, VAEs) run there, outside the objective, so DDP never sees them. Noise comes from
+a generator seeded by the sample's own seed (data.py), never from the global RNG.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from gimdiff_cli.errors import InputError
+from gimdiff_cli.gim.coords import model_channels
+from gimdiff_cli.models.geometry_vae import geometry_vae_loss, vae_scale_factor
+from gimdiff_cli.sampling.schedule import Schedule, prediction_target
+
+TRAINED = {"vae": ("geometry_vae",), "pair": ("pair.geometry", "pair.communication"), "base": ("pair.base",)}
+PARTS = {"vae": ("positions", "mask", "kl"), "pair": ("albedo", "geometry"), "base": ("albedo",)}
+SCALE_SAMPLES = 256  # objects (over all ranks) whose latents measure the geometry latents' mean and std
+
+
+@dataclass(eq=False)
+class Models:
+    """Everything a run trains or uses, loaded from the start bundle onto the training device."""
+
+    pair: nn.Module
+    albedo_vae: nn.Module
+    geometry_vae: nn.Module
+    text: object  # models.text.CLIPText
+    schedule: Schedule
+    index: dict
+    scheduler_config: dict
+    bundle: Path
+    azimuth: str
+
+    def module(self, name: str) -> nn.Module:
+        """A trained module by its checkpoint prefix (TRAINED)."""
+        return {"geometry_vae": self.geometry_vae, "pair.geometry": self.pair.geometry,
+                "pair.communication": self.pair.communication, "pair.base": self.pair.base}[name]
+
+    def freeze_all(self) -> None:
+        for m in (self.pair, self.albedo_vae, self.geometry_vae, self.text.model):
+            m.requires_grad_(False).eval()
+
+
+def open_models(bundle: Path, device: torch.device) -> Models:
+    """Load the bundle onto `device`; InputError when its geometry VAE does not fit its encoding."""
+    from gimdiff_cli.models.bundle import load_bundle
+
+    b = load_bundle(bundle, device=str(device))
+    azimuth = b.index.get("geometry", {}).get("azimuth", "cossin")
+    want = len(model_channels(azimuth)) + 1
+    if b.geometry_vae.config.in_channels != want:
+        raise InputError(f"{bundle}: the geometry VAE takes {b.geometry_vae.config.in_channels} channels, the "
+                         f"{azimuth!r} encoding plus the mask gives {want}")
+    return Models(pair=b.pair, albedo_vae=b.albedo_vae, geometry_vae=b.geometry_vae, text=b.text,
+                  schedule=Schedule.from_config(b.scheduler_config), index=b.index,
+                  scheduler_config=b.scheduler_config, bundle=Path(bundle), azimuth=azimuth)
+
+
+def mutable_weights(models: Models, kinds) -> dict[str, torch.Tensor]:
+    """The state of every module a stage of `kinds` trains, keyed `prefix.name` (for checkpoints)."""
+    out = {}
+    for prefix in sorted({p for k in kinds for p in TRAINED[k]}):
+        for name, t in models.module(prefix).state_dict().items():
+            out[f"{prefix}.{name}"] = t
+    return out
+
+
+def load_mutable_weights(models: Models, weights: dict[str, torch.Tensor], source: str) -> None:
+    """The inverse of `mutable_weights` (every module's state must be complete)."""
+    groups: dict[str, dict] = {}
+    for key, t in weights.items():
+        prefix = next((p for ps in TRAINED.values() for p in ps if key.startswith(p + ".")), None)
+        if prefix is None:
+            raise InputError(f"{source}: unexpected tensor {key!r} (not a gimdiff training checkpoint?)")
+        groups.setdefault(prefix, {})[key[len(prefix) + 1:]] = t
+    for prefix, state in groups.items():
+        models.module(prefix).load_state_dict(state, strict=True)
+
+
+# -- objectives ------------------------------------------------------------------------------
+
+
+class VAEObjective(nn.Module):
+    """Geometry VAE: encode, draw z = mean + std eps, decode, `geometry_vae_loss` (in float32)."""
+
+    def __init__(self, vae: nn.Module):
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, x: torch.Tensor, eps: torch.Tensor):
+        from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
+
+        posterior = DiagonalGaussianDistribution(self.vae.encode(x).latent_dist.parameters.float())
+        z = posterior.mean + posterior.std * eps
+        recon = self.vae.decode(z).sample.float()
+        out = geometry_vae_loss(recon, x, posterior)
+        return out.loss, {"positions": out.positions.detach(), "mask": out.mask.detach(), "kl": out.kl.detach()}
+
+
+class PairObjective(nn.Module):
+    """The method's loss: MSE to the v (or epsilon) target on both streams, summed."""
+
+    def __init__(self, pair: nn.Module):
+        super().__init__()
+        self.pair = pair
+
+    def forward(self, xa, xg, t, ctx, target_a, target_g):
+        pa, pg = self.pair(xa, xg, t, ctx)
+        la, lg = F.mse_loss(pa.float(), target_a), F.mse_loss(pg.float(), target_g)
+        return la + lg, {"albedo": la.detach(), "geometry": lg.detach()}
+
+
+class BaseObjective(nn.Module):
+    """A text-to-albedo UNet on its own (the bundle's base), same loss on the albedo latent."""
+
+    def __init__(self, unet: nn.Module):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, xa, t, ctx, target_a):
+        loss = F.mse_loss(self.unet(xa, t, ctx).sample.float(), target_a)
+        return loss, {"albedo": loss.detach()}
+
+
+def objective(kind: str, models: Models) -> nn.Module:
+    """The stage's objective with exactly its trained modules requiring grad (all in train mode)."""
+    models.freeze_all()
+    for prefix in TRAINED[kind]:
+        models.module(prefix).requires_grad_(True).train()
+    if kind == "vae":
+        return VAEObjective(models.geometry_vae)
+    if kind == "pair":
+        return PairObjective(models.pair)
+    return BaseObjective(models.pair.base)
+
+
+def set_gradient_checkpointing(kind: str, models: Models, enabled: bool) -> None:
+    if kind == "pair":
+        models.pair.enable_gradient_checkpointing(enabled)
+        return
+    module = models.geometry_vae if kind == "vae" else models.pair.base
+    module.enable_gradient_checkpointing() if enabled else module.disable_gradient_checkpointing()
+
+
+# -- inputs ------------------------------------------------------------------------------------
+
+
+def _noise(seeds: list[int], shapes: list[tuple], device) -> list[torch.Tensor]:
+    """Per sample, one generator seeded by its seed draws a tensor of each shape (in order)."""
+    draws = [[] for _ in shapes]
+    for seed in seeds:
+        g = torch.Generator().manual_seed(int(seed))
+        for k, shape in enumerate(shapes):
+            draws[k].append(torch.randn(shape, generator=g))
+    return [torch.stack(d).to(device) for d in draws]
+
+
+def latent_shape(vae: nn.Module, resolution: int) -> tuple[int, int, int]:
+    f = vae_scale_factor(vae.config)
+    return (int(vae.config.latent_channels), resolution // f, resolution // f)
+
+
+def encode(vae: nn.Module, x: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """(x -> posterior sample with the given eps - shift) x scaling_factor, in float32."""
+    posterior = vae.encode(x).latent_dist
+    z = posterior.mean.float() + posterior.std.float() * eps
+    shift = vae.config.get("shift_factor", None) or 0.0
+    return (z - shift) * float(vae.config.scaling_factor)
+
+
+def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor):
+    abar = torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64, device=z.device)[t]
+    alpha = abar.sqrt().float().view(-1, 1, 1, 1)
+    sigma = (1.0 - abar).sqrt().float().view(-1, 1, 1, 1)
+    return alpha * z + sigma * noise, prediction_target(z, noise, alpha, sigma, models.schedule.prediction_type)
+
+
+@torch.no_grad()
+def prepare(kind: str, models: Models, batch: dict, device: torch.device) -> dict:
+    """A collated batch (data.collate) -> the objective's keyword inputs, on `device`."""
+    seeds, t = batch["seed"], batch["timestep"].to(device)
+    res = batch["geometry"].shape[-1]
+    if kind == "vae":
+        x = batch["geometry"].to(device)
+        (eps,) = _noise(seeds, [latent_shape(models.geometry_vae, res)], device)
+        return {"x": x, "eps": eps}
+    ctx = models.text.encode(batch["caption"])
+    la = latent_shape(models.albedo_vae, res)
+    if kind == "base":
+        eps_a, noise_a = _noise(seeds, [la, la], device)
+        za = encode(models.albedo_vae, batch["albedo"].to(device), eps_a)
+        xa, target_a = _noised(models, za, noise_a, t)
+        return {"xa": xa, "t": t, "ctx": ctx, "target_a": target_a}
+    lg = latent_shape(models.geometry_vae, res)
+    eps_a, eps_g, noise_a, noise_g = _noise(seeds, [la, lg, la, lg], device)
+    za = encode(models.albedo_vae, batch["albedo"].to(device), eps_a)
+    zg = encode(models.geometry_vae, batch["geometry"].to(device), eps_g)
+    xa, target_a = _noised(models, za, noise_a, t)
+    xg, target_g = _noised(models, zg, noise_g, t)
+    return {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
+
+
+# -- after a VAE stage -----------------------------------------------------------------------
+
+
+@torch.no_grad()
+def latent_statistics(models: Models, items, seed: int, stage: int, resolution: int, batch: int, rank: int,
+                      world: int) -> torch.Tensor:
+    """Sum, sum of squares and count (float64, (3,)) of the unscaled posterior samples of this
+    rank's share of the stage stream's first min(SCALE_SAMPLES, objects) positions, unrotated."""
+    from gimdiff_cli.train.data import GIMDataset, SampleStream, collate
+
+    vae = models.geometry_vae
+    stream = SampleStream(tuple(items), seed, stage, (0,), 0.0, models.schedule.num_train_timesteps)
+    per_rank = max(1, min(SCALE_SAMPLES, len(items)) // world)
+    specs = [stream.spec(q) for q in range(rank * per_rank, (rank + 1) * per_rank)]
+    data = GIMDataset(stream, resolution, models.azimuth)
+    device = next(vae.parameters()).device
+    acc = torch.zeros(3, dtype=torch.float64, device=device)
+    for k in range(0, len(specs), batch):
+        chunk = collate([data[s] for s in specs[k:k + batch]])
+        x = chunk["geometry"].to(device)
+        (eps,) = _noise(chunk["seed"], [latent_shape(vae, resolution)], device)
+        posterior = vae.encode(x).latent_dist
+        z = (posterior.mean.float() + posterior.std.float() * eps).double()
+        acc += torch.stack([z.sum(), (z * z).sum(), torch.tensor(float(z.numel()), dtype=torch.float64, device=device)])
+    return acc
+
+
+def set_latent_scale(vae: nn.Module, stats: torch.Tensor) -> tuple[float, float]:
+    """From summed statistics: shift_factor = mean and scaling_factor = 1 / std, as SD measured its
+    0.18215, so the diffusion stages see zero-mean, unit-variance geometry latents."""
+    total, squares, n = (float(v) for v in stats)
+    mean = total / n
+    std = max((squares / n - mean * mean), 1e-12) ** 0.5
+    vae.register_to_config(scaling_factor=1.0 / std, shift_factor=mean)
+    return mean, 1.0 / std
+
+
+# -- the start bundle, sampling during a pair stage --------------------------------------------
+
+
+def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cross_attention: bool = False,
+                 seed: int = 0) -> Path:
+    """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
+    init-model (rank 0 builds it, the others wait at `barrier`)."""
+    from gimdiff_cli.models.bundle import INDEX
+
+    base = Path(base)
+    if (base / INDEX).is_file():
+        return base
+    if not (base / "model_index.json").is_file():
+        raise InputError(f"{base}: base.path is neither a gimdiff bundle ({INDEX}) nor an SD folder (model_index.json)")
+    out = Path(run_dir) / "init_bundle"
+    if is_main and not (out / INDEX).is_file():
+        from gimdiff_cli.models.init_model import init_model
+
+        init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed)
+    barrier()
+    return out
+
+
+def sample_validation(models: Models, prompts, out: Path, resolution: int, steps: int, guidance: float) -> list[str]:
+    """Generate one GIM per prompt (seed = its index) with the live weights: out/NN.npz and NN.png."""
+    from exporters import atomic_write_bytes
+    from exporters.png import png_bytes
+    from gimdiff_cli.generate import GenerateRequest, generate
+    from gimdiff_cli.gim import save_gim
+    from gimdiff_cli.models.bundle import TorchBundle
+    from gimdiff_cli.preview import gim_panels
+    from gimdiff_cli.runtime.torch_backend import TorchBackend
+
+    models.pair.eval()
+    bundle = TorchBundle(path=models.bundle, index=models.index, pair=models.pair, albedo_vae=models.albedo_vae,
+                         geometry_vae=models.geometry_vae, text=models.text, scheduler_config=models.scheduler_config)
+    backend = TorchBackend(bundle, str(next(models.pair.parameters()).device), torch.float32)
+    files = []
+    for k, prompt in enumerate(prompts):
+        gim = generate(backend, GenerateRequest(prompt=prompt, seed=k, steps=steps, guidance=guidance,
+                                                resolution=resolution)).gims[0]
+        files.append(str(save_gim(gim, Path(out) / f"{k:02d}.npz")))
+        files.append(str(atomic_write_bytes(Path(out) / f"{k:02d}.png", png_bytes(gim_panels(gim)))))
+    return files

@@ -1,0 +1,342 @@
+"""`gimdiff train`: config, data, every stage on the tiny sample set, resume, DDP on gloo.
+
+The runs use configs/tiny.yaml on the data `gimdiff_cli.train.sample_data` makes with the real
+converter, shortened with --set. CPU only, one thread per process (conftest).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("diffusers")
+
+from conftest import REPO  # noqa: E402
+from gimdiff_cli.errors import InputError  # noqa: E402
+from gimdiff_cli.train.config import apply_override, load_config  # noqa: E402
+from gimdiff_cli.train.data import SampleStream, resample_gim, sample_arrays  # noqa: E402
+
+TINY = REPO / "configs" / "tiny.yaml"
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    """The sample data (GIMs at 64 px, trained at 32: the chart-aware pooling path) and a bundle."""
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.train.sample_data import make_sample_data
+
+    root = tmp_path_factory.mktemp("train")
+    paths = make_sample_data(root / "sample", resolution=64)
+    bundle, _ = init_model(paths["tiny_sd"], root / "bundle")
+    return {**paths, "bundle": bundle}
+
+
+def sets(sample, *extra, base=None):
+    return [f"data.path={sample['gims']}", f"base.path={base or sample['bundle']}", *extra]
+
+
+def cli(*args, timeout=600):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("GIMDIFF_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "gimdiff_cli", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def rows(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def final_weights(run):
+    from gimdiff_cli.train.checkpoint import latest_checkpoint, load_checkpoint
+
+    return load_checkpoint(latest_checkpoint(run))[0]
+
+
+def assert_same_weights(a, b, atol=0.0):
+    assert sorted(a) == sorted(b)
+    worst = max(float((a[k] - b[k]).abs().max()) for k in a)
+    assert worst <= atol, f"weights differ by up to {worst}"
+
+
+# -- config ------------------------------------------------------------------------------------
+
+
+def test_tiny_config_has_every_stage_and_reads_back():
+    cfg = load_config(TINY)
+    assert [s.kind for s in cfg.stages] == ["vae", "base", "pair"]
+    from gimdiff_cli.train.config import config_from_dict
+
+    assert config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    good = "data: {path: d}\nbase: {path: b}\n"
+    for text, words in [
+        (good + "stages: [{kind: vae, stepz: 3}]\n", "unknown key 'stages.0.stepz'"),
+        (good + "stages: [{kind: vae}]\nlearning_rate: 1\n", "unknown key 'learning_rate'"),
+        (good + "stages: [{kind: vae, steps: many}]\n", "stages.0.steps: want an integer, got 'many'"),
+        (good + "stages: [{kind: gan}]\n", "stages.0: kind: want one of vae, pair, base, got 'gan'"),
+        (good + "stages: [{kind: vae}]\nema: {decay: 2}\n", "ema: decay: want 0 <= decay < 1"),
+        ("data: {path: d}\nstages: [{kind: vae}]\n", "data.path and base.path are required"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(InputError) as e:
+            load_config(bad)
+        assert str(e.value).startswith(f"{bad}: ") and words in str(e.value), str(e.value)
+
+
+def test_config_differences_name_the_changed_keys():
+    from gimdiff_cli.train.config import differences
+
+    a = load_config(TINY).to_dict()
+    b = load_config(TINY, ["stages.2.steps=7", "log_every=3"]).to_dict()
+    assert differences(a, b) == ["log_every", "stages.2.steps"] and differences(a, a) == []
+
+
+def test_set_overrides_are_typed_by_the_field():
+    cfg = load_config(TINY, ["stages.*.steps=5", "stages.1.lr=1e-4", "ema.enabled=false", "seed=3",
+                             "data.path=123", "validation.prompts=[a cat, a dog]", "data.rotations=[90, 180]"])
+    assert [s.steps for s in cfg.stages] == [5, 5, 5]
+    assert cfg.stages[1].lr == 1e-4 and isinstance(cfg.stages[1].lr, float)
+    assert cfg.ema.enabled is False and cfg.seed == 3 and cfg.data.path == "123"
+    assert cfg.validation.prompts == ("a cat", "a dog") and cfg.data.rotations == (90, 180)
+    for item, words in [("stages.0.nope=1", "unknown key 'stages.0.nope'"), ("seed=abc", "seed: want an integer"),
+                        ("stages.9.lr=1", "stages.9: want an index below 3"), ("precision=fp8", "precision: want one of"),
+                        ("ema=1", "ema: want a mapping"), ("novalue", "want KEY=VALUE")]:
+        with pytest.raises(InputError, match="--set") as e:
+            apply_override(cfg, item)
+        assert words in str(e.value), str(e.value)
+
+
+# -- data --------------------------------------------------------------------------------------
+
+
+def two_chart_gim(size=8):
+    """Chart 0 in columns 0..2 at x ~ -0.4, chart 1 in columns 3.. at x ~ +0.4 (no gap, on purpose:
+    the 2x2 blocks over columns 2..3 hold both charts), the last row empty."""
+    i, j = np.mgrid[0:size, 0:size].astype(np.float32)
+    chart = np.where(j < 3, 0, 1).astype(np.int32)
+    chart[-1] = -1
+    mask = chart >= 0
+    xyz = np.stack([np.where(j < 3, -0.4, 0.4) + 0.01 * j, 0.05 * i, 0.01 * i * j], -1).astype(np.float32)
+    xyz[~mask] = 0
+    albedo = np.where(mask[..., None], np.where(j[..., None] < 3, [250, 0, 0], [0, 0, 250]), 0).astype(np.uint8)
+    return xyz, mask, chart, albedo
+
+
+def test_resampling_never_averages_positions_across_charts():
+    xyz, mask, chart, albedo = two_chart_gim(8)
+    p, m, a = resample_gim(xyz, mask, chart, albedo, 4)  # 2x2 pooling
+    assert p.shape == (4, 4, 3) and m.shape == (4, 4) and a.shape == (4, 4, 3)
+    x = p[..., 0][m]
+    assert np.all((x < -0.3) | (x > 0.3)), "a pooled position mixes the two charts"
+    # Column block 1 (pixels 2..3) holds one pixel of each chart: the first (chart 0) wins with half.
+    assert np.allclose(p[0, 1], xyz[0:2, 2].mean(0)) and tuple(a[0, 1]) == (250, 0, 0)
+    # Row 7 is empty: row 6's half block stays valid, except where it splits between two charts.
+    assert m[:3].all() and m[3].tolist() == [True, False, True, True]
+    # Any other ratio takes exact source pixels.
+    p, m, a = resample_gim(xyz, mask, chart, albedo, 5)
+    src = {tuple(v) for v in xyz[mask]}
+    assert all(tuple(v) in src for v in p[m])
+    # Upscaling too.
+    p, m, _ = resample_gim(xyz, mask, chart, albedo, 12)
+    assert all(tuple(v) in src for v in p[m]) and m.sum() > mask.sum()
+
+
+def test_rotation_turns_albedo_and_geometry_together(sample):
+    path = sorted(sample["gims"].glob("*.npz"))[1]
+    g0, a0 = sample_arrays(path, 32, 0, "cossin")
+    assert g0.shape == (5, 32, 32) and a0.shape == (3, 32, 32)
+    assert set(np.unique(g0[-1])) == {-1.0, 1.0} and -1 <= a0.min() and a0.max() <= 1
+    assert np.all(g0[:-1][:, g0[-1] < 0] == 0), "background positions sit at the middle value"
+    for k in (1, 2, 3):
+        gk, ak = sample_arrays(path, 32, k, "cossin")
+        assert np.array_equal(gk, np.rot90(g0, k, axes=(1, 2))) and np.array_equal(ak, np.rot90(a0, k, axes=(1, 2)))
+
+
+def test_sample_order_is_sharded_deterministic_and_independent_of_world_size():
+    from gimdiff_cli.train.data import Item
+
+    items = tuple(Item(f"{k}.npz", (f"cap {k}", f"other {k}")) for k in range(5))
+    stream = SampleStream(items, seed=7, stage=0, caption_dropout=0.3)
+    assert stream.spec(12) == SampleStream(items, seed=7, stage=0, caption_dropout=0.3).spec(12)
+    # Two ranks split every step; one rank with two accumulation steps sees the same samples.
+    for step in range(4):
+        ranks = [stream.micro_batch(step, 0, r, 2, 1, 4) for r in (0, 1)]
+        accum = [stream.micro_batch(step, j, 0, 1, 2, 4) for j in (0, 1)]
+        assert ranks == accum and len(ranks[0]) == 2
+    # Each epoch visits every object once.
+    epoch = [stream.spec(q).index for q in range(5, 10)]
+    assert sorted(epoch) == list(range(5))
+    specs = [stream.spec(q) for q in range(400)]
+    assert {s.rotation for s in specs} == {0, 1, 2, 3}
+    assert 0.2 < np.mean([s.caption == "" for s in specs]) < 0.4
+    assert all(s.caption in ("", *items[s.index].captions) for s in specs)
+
+
+def test_data_problems_are_named(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    cfg = load_config(TINY, sets(sample, f"data.path={tmp_path}"))
+    with pytest.raises(InputError, match="manifest.jsonl: missing"):
+        train(cfg, tmp_path / "run")
+    cfg = load_config(TINY, sets(sample, f"base.path={tmp_path}"))
+    with pytest.raises(InputError, match="neither a gimdiff bundle"):
+        train(cfg, tmp_path / "run")
+    cfg = load_config(TINY, sets(sample, "stages.0.batch_size=6", "stages.0.grad_accum=4"))
+    with pytest.raises(InputError, match="stages.0: batch_size 6 does not divide"):
+        train(cfg, tmp_path / "run")
+
+
+# -- training ----------------------------------------------------------------------------------
+
+
+def test_every_stage_trains_the_loss_falls_and_the_bundle_generates(tmp_path, sample):
+    run = tmp_path / "run"
+    out = cli("train", TINY, "-o", run, *(f"--set={s}" for s in sets(
+        sample, "stages.*.steps=24", "stages.*.warmup=2", "log_every=4", "checkpoint_every=8",
+        "validation.every=1000", "validation.steps=2", base=sample["tiny_sd"])))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.splitlines() == [str(run / "model")]
+    metrics = rows(run)
+    assert [r["step"] for r in metrics] == list(range(4, 73, 4))
+    for stage, kind, parts in [(0, "vae", ("positions", "mask", "kl")), (1, "base", ("albedo",)),
+                               (2, "pair", ("albedo", "geometry"))]:
+        mine = [r for r in metrics if r["stage"] == stage]
+        assert all(r["kind"] == kind and all(p in r for p in parts) for r in mine)
+        assert all(r["samples_per_s"] > 0 and r["lr"] > 0 for r in mine)
+        first, last = np.mean([r["loss"] for r in mine[:2]]), np.mean([r["loss"] for r in mine[-2:]])
+        assert last < first, f"stage {stage} ({kind}): loss {first:.4f} -> {last:.4f}"
+    index = json.loads((run / "model" / "gimdiff_bundle.json").read_text())
+    assert index["trained"] is True and index["defaults"]["resolution"] == 32
+    vae = json.loads((run / "model" / "geometry_vae" / "config.json").read_text())
+    assert vae["scaling_factor"] != 1.0 and vae["shift_factor"] is not None
+    # Checkpoints: complete folders, state readable without pickle.
+    ckpts = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert ckpts == ["step_00000064", "step_00000072"]
+    state = torch.load(run / "checkpoints" / "step_00000064" / "state.pt", weights_only=True)
+    assert state["stage"] == 2 and state["stage_step"] == 16 and state["optimizer"]["state"]
+    assert state["config"]["stages"][2]["kind"] == "pair" and set(state["ema"]["shadow"]) == set(state["param_names"])
+    assert (run / "validation.jsonl").is_file() and len(list((run / "validation").glob("*/*.npz"))) == 2
+    gen = cli("generate", "a red box", "--model", run / "model", "-o", tmp_path / "m.glb", "--steps", "2",
+              "--save-gim", tmp_path / "m.npz")
+    assert gen.returncode in (0, 1) and "internal error" not in gen.stderr, gen.stderr  # 1: no surface yet
+    assert (tmp_path / "m.npz").is_file()
+    # A second run into the same folder must say --resume.
+    from gimdiff_cli.train.loop import train
+
+    with pytest.raises(InputError, match="pass --resume"):
+        train(load_config(TINY, sets(sample)), run)
+
+
+SHORT = ("stages.*.resolution=16", "stages.*.batch_size=4", "stages.*.warmup=1", "validation=null")
+
+
+def short(sample, *extra):
+    return load_config(TINY, sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=6",
+                                  "checkpoint_every=2", "log_every=1", *extra))
+
+
+def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    cfg = short(sample)
+    train(cfg, tmp_path / "a")
+
+    class Stop(Exception):
+        pass
+
+    def stop_at(step):
+        def callback(event):
+            if event["type"] == "step" and event["step"] == step:
+                raise Stop
+
+        return callback
+
+    with pytest.raises(Stop):  # mid pair stage: optimiser, EMA, VAE scale and the finished stages restored
+        train(cfg, tmp_path / "b", callback=stop_at(8))
+    assert not (tmp_path / "b" / "model").exists()
+    events = []
+    train(cfg, tmp_path / "b", resume=True, callback=events.append)
+    assert events[0]["text"].startswith("resuming from") and events[1] == {"type": "start", "step": 8, "total_steps": 12}
+    assert_same_weights(final_weights(tmp_path / "a"), final_weights(tmp_path / "b"))
+    assert [r["loss"] for r in rows(tmp_path / "a")] == [r["loss"] for r in rows(tmp_path / "b")]
+    a, b = (json.loads((tmp_path / r / "model" / "geometry_vae" / "config.json").read_text()) for r in "ab")
+    assert a["scaling_factor"] == b["scaling_factor"]
+
+
+def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=60", "checkpoint_every=3")
+    train(load_config(TINY, overrides), tmp_path / "ref")  # the uninterrupted run, in this process
+    run = tmp_path / "run"
+    args = [f"--set={s}" for s in overrides]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "gimdiff_cli", "train", str(TINY), "-o", str(run), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        found = list((run / "checkpoints").glob("step_*")) if (run / "checkpoints").is_dir() else []
+        if any(int(p.name[5:]) >= 12 for p in found):
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    assert not (run / "model").exists(), "the run finished before it was killed"
+    out = cli("train", TINY, "-o", run, "--resume", *args)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "resuming from" in out.stderr
+    assert_same_weights(final_weights(tmp_path / "ref"), final_weights(run))
+    assert [r["loss"] for r in rows(run)] == [r["loss"] for r in rows(tmp_path / "ref")]
+
+
+def test_two_processes_on_gloo_keep_identical_weights(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=4", "checkpoint_every=2")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          "-m", "gimdiff_cli", "train", str(TINY), "-o", str(tmp_path / "ddp"),
+                          *(f"--set={s}" for s in overrides)], capture_output=True, text=True, env=env, timeout=600)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    assert ddp.stdout.splitlines() == [str(tmp_path / "ddp" / "model")], "only rank 0 reports"
+    metas = [json.loads((p / "meta.json").read_text()) for p in sorted((tmp_path / "ddp" / "checkpoints").iterdir())]
+    assert metas and all(len(m["fingerprints"]) == 2 and len(set(m["fingerprints"])) == 1 for m in metas)
+    # The same samples per step: one process accumulating two micro-batches reaches the same weights.
+    train(load_config(TINY, [*overrides, "stages.*.grad_accum=2"]), tmp_path / "one")
+    assert_same_weights(final_weights(tmp_path / "ddp"), final_weights(tmp_path / "one"), atol=1e-5)
+
+
+def test_checkpointing_and_loader_workers_change_nothing_and_bf16_runs(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    cfg = short(sample, "stages.1.steps=1", "stages.2.steps=2")
+    train(cfg, tmp_path / "plain")
+    train(apply_override(cfg, "gradient_checkpointing=true"), tmp_path / "gc")
+    assert_same_weights(final_weights(tmp_path / "plain"), final_weights(tmp_path / "gc"), atol=1e-5)
+    train(apply_override(cfg, "data.num_workers=2"), tmp_path / "workers")
+    assert_same_weights(final_weights(tmp_path / "plain"), final_weights(tmp_path / "workers"))
+    train(apply_override(cfg, "precision=bf16"), tmp_path / "bf16")
+    assert all(np.isfinite(r["loss"]) for r in rows(tmp_path / "bf16"))
+
+
+@pytest.mark.slow
+def test_compile_gives_the_same_training(tmp_path, sample):
+    """torch.compile (inductor on the CPU: about a minute to compile the VAE)."""
+    from gimdiff_cli.train.loop import train
+
+    cfg = load_config(TINY, sets(sample, "stages=[{kind: vae, resolution: 16, batch_size: 4, steps: 2, warmup: 0}]",
+                                 "validation=null"))
+    train(cfg, tmp_path / "eager")
+    train(apply_override(cfg, "compile=true"), tmp_path / "compiled")
+    assert_same_weights(final_weights(tmp_path / "eager"), final_weights(tmp_path / "compiled"), atol=1e-4)
