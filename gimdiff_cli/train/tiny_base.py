@@ -35,34 +35,54 @@ def write_tiny_tokenizer(folder: Path) -> Path:
     return folder
 
 
-def write_tiny_sd(path: str | Path, seed: int = 0) -> Path:
-    """Write the tiny SD-shaped folder at `path` (replacing its components) and return the path."""
+def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", context: int | None = None,
+                  unet_channels: tuple[int, ...] = (32, 64), layers_per_block: int = 1, all_cross_attention: bool = False,
+                  vae_channels: tuple[int, ...] = (16, 32), text_layers: int = 2, sample_size: int = 16) -> Path:
+    """Write a tiny SD-shaped folder at `path` (replacing its components) and return the path.
+
+    style "sd21": linear projections, per-block head counts, zero-SNR v-prediction (the default,
+    and what `gimdiff train` trains from); "sd15": conv projections, one head width, epsilon
+    prediction (as SD 1.5). `context` defaults to 48 (sd21) or 32 (sd15). The other arguments
+    size the UNet (`all_cross_attention` puts cross-attention in every level), the VAE and the
+    text encoder, for benchmarks that want compute to dominate.
+    """
     import torch
     from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
+    if style not in ("sd15", "sd21"):
+        raise ValueError(f"style {style!r}: want sd15 or sd21")
     path = Path(path)
     torch.manual_seed(seed)
+    context = context or (CONTEXT_WIDTH if style == "sd21" else 32)
+    levels = len(unet_channels)
+    down = ("CrossAttnDownBlock2D",) * levels if all_cross_attention else ("CrossAttnDownBlock2D",) * (levels - 1) + ("DownBlock2D",)
+    up = ("CrossAttnUpBlock2D",) * levels if all_cross_attention else ("UpBlock2D",) + ("CrossAttnUpBlock2D",) * (levels - 1)
     unet = UNet2DConditionModel(
-        sample_size=16, in_channels=4, out_channels=4, layers_per_block=1,
-        block_out_channels=(32, 64), down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
-        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"), cross_attention_dim=CONTEXT_WIDTH,
-        attention_head_dim=(2, 4), norm_num_groups=8, use_linear_projection=True,
+        sample_size=sample_size, in_channels=4, out_channels=4, layers_per_block=layers_per_block,
+        block_out_channels=tuple(unet_channels), down_block_types=down, up_block_types=up,
+        cross_attention_dim=context, norm_num_groups=min(32, unet_channels[0] // 4),
+        attention_head_dim=8 if style == "sd15" else tuple(max(1, c // 16) for c in unet_channels),
+        use_linear_projection=style == "sd21",
     )
     vae = AutoencoderKL(
-        in_channels=3, out_channels=3, latent_channels=4, block_out_channels=(16, 32),
-        down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
-        norm_num_groups=8, sample_size=32,
+        in_channels=3, out_channels=3, latent_channels=4, block_out_channels=tuple(vae_channels),
+        down_block_types=("DownEncoderBlock2D",) * len(vae_channels), up_block_types=("UpDecoderBlock2D",) * len(vae_channels),
+        norm_num_groups=min(32, vae_channels[0] // 2), sample_size=sample_size * 2 ** (len(vae_channels) - 1),
     )
     write_tiny_tokenizer(path / "tokenizer")
     vocab = json.loads((path / "tokenizer" / "vocab.json").read_text())
     text = CLIPTextModel(CLIPTextConfig(
-        vocab_size=len(vocab), hidden_size=CONTEXT_WIDTH, intermediate_size=64, num_hidden_layers=2,
-        num_attention_heads=4, max_position_embeddings=77, projection_dim=CONTEXT_WIDTH,
+        vocab_size=len(vocab), hidden_size=context, intermediate_size=2 * context, num_hidden_layers=text_layers,
+        num_attention_heads=4, max_position_embeddings=77, projection_dim=context,
         bos_token_id=0, eos_token_id=1, pad_token_id=1))
-    sched = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
-                          prediction_type="v_prediction", rescale_betas_zero_snr=True,
-                          timestep_spacing="trailing", clip_sample=False, set_alpha_to_one=False)
+    common = dict(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012, clip_sample=False,
+                  set_alpha_to_one=False)
+    if style == "sd21":
+        sched = DDIMScheduler(prediction_type="v_prediction", rescale_betas_zero_snr=True,
+                              timestep_spacing="trailing", **common)
+    else:
+        sched = DDIMScheduler(prediction_type="epsilon", **common)
     unet.save_pretrained(path / "unet")
     vae.save_pretrained(path / "vae")
     from transformers.utils import logging as hf_logging
