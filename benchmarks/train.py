@@ -28,15 +28,9 @@ from _common import machine, table  # noqa: E402
 
 import torch  # noqa: E402
 
+from _sd21 import SD21_UNET, SD21_VAE  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
-SD21_UNET = dict(
-    sample_size=96, in_channels=4, out_channels=4, layers_per_block=2, block_out_channels=(320, 640, 1280, 1280),
-    down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
-    up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3, cross_attention_dim=1024,
-    attention_head_dim=(5, 10, 20, 20), use_linear_projection=True, upcast_attention=True,
-)
-SD21_VAE = dict(block_out_channels=(128, 256, 512, 512), down_block_types=("DownEncoderBlock2D",) * 4,
-                up_block_types=("UpDecoderBlock2D",) * 4, layers_per_block=2, latent_channels=4, sample_size=768)
 SD21_TEXT = dict(hidden_size=1024, intermediate_size=4096, num_attention_heads=16, num_hidden_layers=23,
                  max_position_embeddings=77, vocab_size=49408, hidden_act="gelu", projection_dim=512)
 SMALL_UNET = dict(SD21_UNET, block_out_channels=(32, 64, 64, 64), attention_head_dim=(1, 2, 2, 2),

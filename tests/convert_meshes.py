@@ -17,24 +17,11 @@ def textured(vertices, faces, uv, image=None, color=None) -> trimesh.Trimesh:
 
 
 def cube_six_islands() -> trimesh.Trimesh:
-    """A unit cube whose six faces are six separate UV islands in a 3x2 atlas, wound outwards."""
-    box = trimesh.creation.box()
-    verts, faces, uvs = [], [], []
-    for axis in range(3):
-        for sign in (-1, 1):
-            n = np.zeros(3)
-            n[axis] = sign
-            u_ax = np.zeros(3)
-            u_ax[(axis + 1) % 3] = 1
-            v_ax = np.cross(n, u_ax)
-            k = len(verts)
-            corners = [0.5 * n + 0.5 * (a * u_ax + b * v_ax) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-            verts += corners
-            cell = axis * 2 + (sign > 0)
-            cu, cv = (cell % 3) / 3, (cell // 3) / 2
-            uvs += [[cu + 0.02 + 0.29 * a, cv + 0.02 + 0.46 * b] for a, b in ((0, 0), (1, 0), (1, 1), (0, 1))]
-            faces += [[k, k + 1, k + 2], [k, k + 2, k + 3]]
-    del box
+    """A unit cube whose six faces are six separate UV islands in a 3x2 atlas, wound outwards
+    (the training sample generator's box), with a flat red texture."""
+    from gimdiff_cli.train.sample_data import box
+
+    verts, faces, uvs = box([1.0, 1.0, 1.0])
     image = Image.fromarray(np.tile(np.array([[200, 40, 40]], np.uint8), (64, 64, 1)))
     return textured(verts, faces, uvs, image=image)
 
