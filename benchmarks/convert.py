@@ -41,7 +41,7 @@ def main() -> None:
         name = path.relative_to(args.meshes).as_posix()
         try:
             t = time.process_time()
-            fast = convert_mesh(path, resolution=args.speed_res)
+            convert_mesh(path, resolution=args.speed_res)
             cpu = time.process_time() - t
             res = convert_mesh(path, resolution=args.quality_res)
             q = conversion_quality(path, res.gim, samples=args.samples)
