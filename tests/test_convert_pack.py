@@ -358,16 +358,16 @@ def test_footprints_hold_charts_whose_corners_sit_on_pixel_centres(gap: int, mar
 
 def test_corners_on_pixel_centres_in_both_orientations() -> None:
     # Integer corners at an integer scale land on pixel centres whichever way a chart is turned.
-    # pack_charts picks its own scale, so this drives its skyline packer at 6 px per unit.
-    from gimdiff_cli.convert import pack
+    # pack_charts picks its own scale, so this drives the profile packer at 6 px per unit.
+    from gimdiff_cli.convert import pack_shapes
 
     tri, ids, _ = shaped_charts(60, 9, "mix")
     tri, sizes = local_frames(np.round(tri * 3), ids)
     s, r, gap, margin = 6.0, 256, 2, 1
     wh = np.ceil(sizes * s).astype(np.int64) + 1 + 2 * margin
     order = np.lexsort((-sizes.min(axis=1), -sizes.max(axis=1)))
-    height, (xy, turned, box, runs) = pack._pack_shapes(
-        pack._Shapes.build(tri, ids, sizes), s, wh, margin, gap, r + gap, order)
+    height, (xy, turned, box, runs) = pack_shapes.pack_profiles(
+        pack_shapes.Shapes.build(tri, ids, sizes), s, wh, margin, gap, r + gap, order)
     assert height <= r + gap and turned.any() and (~turned).any()
     p = Packing(scale=s, offsets=(xy + margin).astype(np.float64), turned=turned,
                 boxes=np.concatenate([xy, xy + box], axis=1), too_small=np.zeros(len(sizes), bool),
