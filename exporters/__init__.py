@@ -27,7 +27,8 @@ def export_mesh(mesh, path: str | os.PathLike) -> list[Path]:
         from exporters.obj import obj_files
 
         files = obj_files(mesh, path.stem)
-        return atomic_write_files({path.with_name(name): data for name, data in files.items()})
+        main = f"{path.stem}.obj"  # written under the exact name asked for (OUT.OBJ stays OUT.OBJ)
+        return atomic_write_files({(path if name == main else path.with_name(name)): data for name, data in files.items()})
     raise ValueError(f"{path}: unknown mesh format {path.suffix!r}, want one of {', '.join(MESH_SUFFIXES)}")
 
 
