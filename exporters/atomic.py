@@ -56,6 +56,22 @@ def _umask() -> int:
     return mask
 
 
+def replace_folder(finished: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """Move a completely written folder `finished` to `target` (same filesystem); an existing
+    `target` is moved aside first and deleted only once the new folder is in place."""
+    import shutil
+
+    finished, target = Path(finished), Path(target)
+    if target.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+        os.replace(target, old / target.name)
+        os.replace(finished, target)
+        shutil.rmtree(old)
+    else:
+        os.replace(finished, target)
+    return target
+
+
 def remove_stale_temporaries(folder: str | os.PathLike, min_age_s: float = 120.0) -> int:
     """Delete temporary files that a killed writer (kill -9, power loss) left under `folder`:
     ours (`.NAME.PID-XXXX.tmp`), whose process is gone and which are older than `min_age_s`

@@ -42,6 +42,7 @@ from typing import Callable
 
 import numpy as np
 
+from exporters.atomic import replace_folder
 from gimdiff_cli.errors import InputError
 
 OPSET = 17
@@ -394,19 +395,8 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
                               "latent_multiple": multiple, "tokenizer": "tokenizer/tokenizer.json",
                               "graphs": graphs}}
         (tmp / INDEX).write_text(json.dumps(new_index, indent=2, sort_keys=True), encoding="utf-8")
-        _replace(tmp, out)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return OnnxExport(path=out, dtype=dtype, opset=opset, checks=checks)
-
-
-def _replace(tmp: Path, out: Path) -> None:
-    """Rename the finished folder into place; an existing one goes only once the new one is there."""
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-        os.replace(out, old / out.name)
-        os.replace(tmp, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, out)

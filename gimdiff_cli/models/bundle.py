@@ -22,6 +22,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from exporters.atomic import replace_folder
 from gimdiff_cli import __version__
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.jsonfile import read_json_object
@@ -131,13 +132,7 @@ def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text
         index = {"format": FORMAT, "format_version": FORMAT_VERSION, "backend": "torch",
                  "created_by": f"gimdiff {__version__}", "components": {c: c for c in COMPONENTS}, **settings}
         (tmp / INDEX).write_text(json.dumps(index, indent=2, sort_keys=True))
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
+        replace_folder(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import torch
 
+from exporters.atomic import replace_folder
+
 FORMAT = "gimdiff.train_state/1"
 FOLDER = "checkpoints"
 
@@ -54,13 +56,7 @@ def save_checkpoint(run_dir: Path, step: int, weights: dict[str, torch.Tensor], 
         _fsync_write(tmp / "state.pt", buf.getvalue())
         _fsync_write(tmp / "meta.json", json.dumps({"format": FORMAT, "step": step, "written": time.time(), **meta},
                                                    indent=2, sort_keys=True).encode())
-        if final.exists():  # the same step again (a rerun after a resume): replace it whole
-            old = Path(tempfile.mkdtemp(prefix=f".{final.name}.old.", dir=root))
-            os.replace(final, old / final.name)
-            os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, final)
+        replace_folder(tmp, final)  # the same step again (a rerun after a resume) is replaced whole
         _fsync_dir(root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
