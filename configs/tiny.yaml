@@ -1,7 +1,7 @@
 # Every stage in miniature, on the CPU, in about two minutes (docs/training.md):
 #
 #   python -m gimdiff_cli.train.sample_data runs/sample     # 8 procedural meshes -> GIMs, a tiny SD folder
-#   gimdiff train configs/tiny.yaml -o runs/tiny            # vae -> base -> pair
+#   gimdiff train configs/tiny.yaml -o runs/tiny            # vae -> albedo_vae -> base -> pair
 #   gimdiff generate "a red box" --model runs/tiny/model -o box.glb
 #
 # Relative paths are taken from the working directory (run from the repository root). The models
@@ -20,6 +20,8 @@ stages:
   # Tiny models from scratch take learning rates ~30-60x the paper's 3e-5 (which fine-tunes
   # next to a pretrained SD UNet); short warmups because the runs are short.
   - {kind: vae,  resolution: 32, batch_size: 8, steps: 200, lr: 2.0e-3, warmup: 20}
+  # A tiny base made from scratch has a random albedo VAE: train it before its UNet learns its latents.
+  - {kind: albedo_vae, resolution: 32, batch_size: 8, steps: 150, lr: 2.0e-3, warmup: 20}
   # The base stage trains the tiny base UNet itself (text -> albedo latents): tiny bases only.
   - {kind: base, resolution: 32, batch_size: 8, steps: 150, lr: 1.0e-3, warmup: 20}
   # The method: frozen base, geometry branch + exchange layers, loss on both latents.

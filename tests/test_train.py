@@ -71,7 +71,7 @@ def assert_same_weights(a, b, atol=0.0):
 
 def test_tiny_config_has_every_stage_and_reads_back():
     cfg = load_config(TINY)
-    assert [s.kind for s in cfg.stages] == ["vae", "base", "pair"]
+    assert [s.kind for s in cfg.stages] == ["vae", "albedo_vae", "base", "pair"]
     from gimdiff_cli.train.config import config_from_dict
 
     assert config_from_dict(cfg.to_dict()) == cfg
@@ -84,7 +84,7 @@ def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
         (good + "stages: [{kind: vae, stepz: 3}]\n", "unknown key 'stages.0.stepz'"),
         (good + "stages: [{kind: vae}]\nlearning_rate: 1\n", "unknown key 'learning_rate'"),
         (good + "stages: [{kind: vae, steps: many}]\n", "stages.0.steps: want an integer, got 'many'"),
-        (good + "stages: [{kind: gan}]\n", "stages.0: kind: want one of vae, pair, base, got 'gan'"),
+        (good + "stages: [{kind: gan}]\n", "stages.0: kind: want one of vae, albedo_vae, pair, base, got 'gan'"),
         (good + "stages: [{kind: vae}]\nema: {decay: 2}\n", "ema: decay: want 0 <= decay < 1"),
         ("data: {path: d}\nstages: [{kind: vae}]\n", "data.path and base.path are required"),
     ]:
@@ -105,12 +105,12 @@ def test_config_differences_name_the_changed_keys():
 def test_set_overrides_are_typed_by_the_field():
     cfg = load_config(TINY, ["stages.*.steps=5", "stages.1.lr=1e-4", "ema.enabled=false", "seed=3",
                              "data.path=123", "validation.prompts=[a cat, a dog]", "data.rotations=[90, 180]"])
-    assert [s.steps for s in cfg.stages] == [5, 5, 5]
+    assert [s.steps for s in cfg.stages] == [5, 5, 5, 5]
     assert cfg.stages[1].lr == 1e-4 and isinstance(cfg.stages[1].lr, float)
     assert cfg.ema.enabled is False and cfg.seed == 3 and cfg.data.path == "123"
     assert cfg.validation.prompts == ("a cat", "a dog") and cfg.data.rotations == (90, 180)
     for item, words in [("stages.0.nope=1", "unknown key 'stages.0.nope'"), ("seed=abc", "seed: want an integer"),
-                        ("stages.9.lr=1", "stages.9: want an index below 3"), ("precision=fp8", "precision: want one of"),
+                        ("stages.9.lr=1", "stages.9: want an index below 4"), ("precision=fp8", "precision: want one of"),
                         ("ema=1", "ema: want a mapping"), ("novalue", "want KEY=VALUE")]:
         with pytest.raises(InputError, match="--set") as e:
             apply_override(cfg, item)
@@ -208,9 +208,9 @@ def test_every_stage_trains_the_loss_falls_and_the_bundle_generates(tmp_path, sa
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.splitlines() == [str(run / "model")]
     metrics = rows(run)
-    assert [r["step"] for r in metrics] == list(range(4, 73, 4))
-    for stage, kind, parts in [(0, "vae", ("positions", "mask", "kl")), (1, "base", ("albedo",)),
-                               (2, "pair", ("albedo", "geometry"))]:
+    assert [r["step"] for r in metrics] == list(range(4, 97, 4))
+    for stage, kind, parts in [(0, "vae", ("positions", "mask", "kl")), (1, "albedo_vae", ("albedo", "kl")),
+                               (2, "base", ("albedo",)), (3, "pair", ("albedo", "geometry"))]:
         mine = [r for r in metrics if r["stage"] == stage]
         assert all(r["kind"] == kind and all(p in r for p in parts) for r in mine)
         assert all(r["samples_per_s"] > 0 and r["lr"] > 0 for r in mine)
@@ -220,12 +220,14 @@ def test_every_stage_trains_the_loss_falls_and_the_bundle_generates(tmp_path, sa
     assert index["trained"] is True and index["defaults"]["resolution"] == 32
     vae = json.loads((run / "model" / "geometry_vae" / "config.json").read_text())
     assert vae["scaling_factor"] != 1.0 and vae["shift_factor"] is not None
+    albedo_vae = json.loads((run / "model" / "albedo_vae" / "config.json").read_text())
+    assert albedo_vae["scaling_factor"] != 0.18215 and albedo_vae["shift_factor"] is not None  # measured
     # Checkpoints: complete folders, state readable without pickle.
     ckpts = sorted(p.name for p in (run / "checkpoints").iterdir())
-    assert ckpts == ["step_00000064", "step_00000072"]
-    state = torch.load(run / "checkpoints" / "step_00000064" / "state.pt", weights_only=True)
-    assert state["stage"] == 2 and state["stage_step"] == 16 and state["optimizer"]["state"]
-    assert state["config"]["stages"][2]["kind"] == "pair" and set(state["ema"]["shadow"]) == set(state["param_names"])
+    assert ckpts == ["step_00000088", "step_00000096"]
+    state = torch.load(run / "checkpoints" / "step_00000088" / "state.pt", weights_only=True)
+    assert state["stage"] == 3 and state["stage_step"] == 16 and state["optimizer"]["state"]
+    assert state["config"]["stages"][3]["kind"] == "pair" and set(state["ema"]["shadow"]) == set(state["param_names"])
     assert (run / "validation.jsonl").is_file() and len(list((run / "validation").glob("*/*.npz"))) == 2
     gen = cli("generate", "a red box", "--model", run / "model", "-o", tmp_path / "m.glb", "--steps", "2",
               "--save-gim", tmp_path / "m.npz")
@@ -242,7 +244,8 @@ SHORT = ("stages.*.resolution=16", "stages.*.batch_size=4", "stages.*.warmup=1",
 
 
 def short(sample, *extra):
-    return load_config(TINY, sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=6",
+    return load_config(TINY, sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=2",
+                                  "stages.3.steps=6",
                                   "checkpoint_every=2", "log_every=1", *extra))
 
 
@@ -263,21 +266,23 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path, sam
         return callback
 
     with pytest.raises(Stop):  # mid pair stage: optimiser, EMA, VAE scale and the finished stages restored
-        train(cfg, tmp_path / "b", callback=stop_at(8))
+        train(cfg, tmp_path / "b", callback=stop_at(10))
     assert not (tmp_path / "b" / "model").exists()
     events = []
     train(cfg, tmp_path / "b", resume=True, callback=events.append)
-    assert events[0]["text"].startswith("resuming from") and events[1] == {"type": "start", "step": 8, "total_steps": 12}
+    assert events[0]["text"].startswith("resuming from") and events[1] == {"type": "start", "step": 10, "total_steps": 14}
     assert_same_weights(final_weights(tmp_path / "a"), final_weights(tmp_path / "b"))
     assert [r["loss"] for r in rows(tmp_path / "a")] == [r["loss"] for r in rows(tmp_path / "b")]
-    a, b = (json.loads((tmp_path / r / "model" / "geometry_vae" / "config.json").read_text()) for r in "ab")
-    assert a["scaling_factor"] == b["scaling_factor"]
+    for vae in ("geometry_vae", "albedo_vae"):
+        a, b = (json.loads((tmp_path / r / "model" / vae / "config.json").read_text()) for r in "ab")
+        assert a["scaling_factor"] == b["scaling_factor"] and a["shift_factor"] == b["shift_factor"]
 
 
 def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 
-    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=60", "checkpoint_every=3")
+    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=2", "stages.3.steps=60",
+                 "checkpoint_every=3")
     train(load_config(TINY, overrides), tmp_path / "ref")  # the uninterrupted run, in this process
     run = tmp_path / "run"
     args = [f"--set={s}" for s in overrides]
@@ -303,7 +308,8 @@ def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
 def test_two_processes_on_gloo_keep_identical_weights(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 
-    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=4", "checkpoint_every=2")
+    overrides = sets(sample, *SHORT, "stages.0.steps=4", "stages.1.steps=2", "stages.2.steps=2", "stages.3.steps=4",
+                 "checkpoint_every=2")
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                           "-m", "gimdiff_cli", "train", str(TINY), "-o", str(tmp_path / "ddp"),
@@ -320,7 +326,7 @@ def test_two_processes_on_gloo_keep_identical_weights(tmp_path, sample):
 def test_checkpointing_and_loader_workers_change_nothing_and_bf16_runs(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 
-    cfg = short(sample, "stages.1.steps=1", "stages.2.steps=2")
+    cfg = short(sample, "stages.2.steps=1", "stages.3.steps=2")
     train(cfg, tmp_path / "plain")
     train(apply_override(cfg, "gradient_checkpointing=true"), tmp_path / "gc")
     assert_same_weights(final_weights(tmp_path / "plain"), final_weights(tmp_path / "gc"), atol=1e-5)

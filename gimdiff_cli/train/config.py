@@ -18,7 +18,7 @@ from typing import Any
 
 from gimdiff_cli.errors import InputError
 
-STAGE_KINDS = ("vae", "pair", "base")
+STAGE_KINDS = ("vae", "albedo_vae", "pair", "base")
 PRECISIONS = ("fp32", "bf16")
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -54,7 +54,8 @@ class BaseModelConfig:
 
 @dataclass(frozen=True)
 class StageConfig:
-    # "vae": the geometry VAE; "pair": geometry branch + exchange layers, base frozen (the method);
+    # "vae": the geometry VAE; "albedo_vae": the base's VAE (from-scratch bases only);
+    # "pair": geometry branch + exchange layers, base frozen (the method);
     # "base": the base UNet alone, text -> albedo latents (tiny bases only, docs/training.md).
     kind: str = "pair"
     # Square training size in pixels; GIMs of another size are resampled chart-aware. The paper: 256, then 768.

@@ -149,7 +149,9 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
             raise InputError(f"{latest}: the run's stages were {[s['kind'] for s in state['config']['stages']]}, "
                              f"the config now has {kinds}: resume with the run's stages")
         stages.load_mutable_weights(models, weights, str(latest))
-        models.geometry_vae.register_to_config(**state["geometry_vae"])
+        for name in stages.VAE_KINDS.values():  # checkpoints before albedo_vae stages existed hold no albedo entry
+            if name in state:
+                models.module(name).register_to_config(**state[name])
         ckpt.set_rng_state(state["rng"])
         stage_i, stage_step = state["stage"], state["stage_step"]
         if state["stage_done"]:
@@ -271,10 +273,13 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         ema.copy_to_params()
     stages.set_gradient_checkpointing(stage.kind, models, False)
     models.freeze_all()
-    if stage.kind == "vae":
-        stats = stages.latent_statistics(models, items, cfg.seed, i, stage.resolution, micro, dist.rank, dist.world)
-        mean, scale = stages.set_latent_scale(models.geometry_vae, dist.sum(stats))
-        emit({"type": "message", "text": f"geometry latents: shift_factor {mean:.4f}, scaling_factor {scale:.4f}"})
+    if stage.kind in stages.VAE_KINDS:
+        stats = stages.latent_statistics(models, stage.kind, items, cfg.seed, i, stage.resolution, micro, dist.rank,
+                                         dist.world)
+        name = stages.VAE_KINDS[stage.kind]
+        mean, scale = stages.set_latent_scale(models.module(name), dist.sum(stats))
+        emit({"type": "message", "text": f"{name.split('_')[0]} latents: shift_factor {mean:.4f}, "
+                                         f"scaling_factor {scale:.4f}"})
     _checkpoint(cfg, models, run_dir, dist, emit, offset + stage.steps, i, stage.steps, True, None, None, named,
                 torch.zeros_like(acc))
 
@@ -286,12 +291,13 @@ def _checkpoint(cfg, models, run_dir, dist, emit, step, stage_i, stage_step, don
     if len(set(prints)) > 1:
         raise RuntimeError(f"step {step}: the ranks' weights differ (fingerprints {prints}): training diverged")
     if dist.main:
-        vae = models.geometry_vae.config
         state = {"step": step, "stage": stage_i, "stage_step": stage_step, "stage_done": done,
                  "param_names": [n for n, _ in named], "optimizer": optimizer.state_dict() if optimizer else None,
                  "ema": ema.state_dict() if ema else None, "rng": ckpt.rng_state(), "log_sums": log_sums,
                  "lr_schedule": {"kind": cfg.stages[stage_i].lr_schedule, "lr": lr_at(cfg.stages[stage_i], max(stage_step - 1, 0))},
-                 "geometry_vae": {"scaling_factor": float(vae.scaling_factor), "shift_factor": vae.get("shift_factor")},
+                 **{name: {"scaling_factor": float(models.module(name).config.scaling_factor),
+                           "shift_factor": models.module(name).config.get("shift_factor")}
+                    for name in stages.VAE_KINDS.values()},
                  "config": cfg.to_dict(), "start_bundle": str(models.bundle), "world_size": dist.world}
         meta = {"stage": stage_i, "kind": cfg.stages[stage_i].kind, "stage_step": stage_step, "stage_done": done,
                 "fingerprints": prints, "start_bundle": str(models.bundle), "config": cfg.to_dict()}

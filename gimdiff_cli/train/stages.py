@@ -3,6 +3,7 @@
 | stage  | trained (checkpoint prefixes)          | frozen                          | loss |
 |--------|----------------------------------------|---------------------------------|------|
 | `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
+| `albedo_vae` | `albedo_vae`                     | everything else                 | `albedo_vae_loss` on the albedo atlas (bases made from scratch only) |
 | `pair` | `pair.geometry`, `pair.communication`  | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed |
 | `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
 
@@ -23,11 +24,15 @@ from torch import nn
 
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim.coords import model_channels
+from gimdiff_cli.models.albedo_vae import albedo_vae_loss
 from gimdiff_cli.models.geometry_vae import geometry_vae_loss, vae_scale_factor
 from gimdiff_cli.sampling.schedule import Schedule, prediction_target
 
-TRAINED = {"vae": ("geometry_vae",), "pair": ("pair.geometry", "pair.communication"), "base": ("pair.base",)}
-PARTS = {"vae": ("positions", "mask", "kl"), "pair": ("albedo", "geometry"), "base": ("albedo",)}
+TRAINED = {"vae": ("geometry_vae",), "albedo_vae": ("albedo_vae",), "pair": ("pair.geometry", "pair.communication"),
+           "base": ("pair.base",)}
+PARTS = {"vae": ("positions", "mask", "kl"), "albedo_vae": ("albedo", "kl"), "pair": ("albedo", "geometry"),
+         "base": ("albedo",)}
+VAE_KINDS = {"vae": "geometry_vae", "albedo_vae": "albedo_vae"}  # stage kind -> the VAE it trains
 SCALE_SAMPLES = 256  # objects (over all ranks) whose latents measure the geometry latents' mean and std
 
 
@@ -47,12 +52,13 @@ class Models:
 
     def module(self, name: str) -> nn.Module:
         """A trained module by its checkpoint prefix (TRAINED)."""
-        return {"geometry_vae": self.geometry_vae, "pair.geometry": self.pair.geometry,
+        return {"geometry_vae": self.geometry_vae, "albedo_vae": self.albedo_vae, "pair.geometry": self.pair.geometry,
                 "pair.communication": self.pair.communication, "pair.base": self.pair.base}[name]
 
     def freeze_all(self) -> None:
-        for m in (self.pair, self.albedo_vae, self.geometry_vae, self.text.model):
-            m.requires_grad_(False).eval()
+        for m in (self.pair, self.albedo_vae, self.geometry_vae, getattr(self.text, "model", None)):
+            if isinstance(m, nn.Module):  # a sentence encoder runs in onnxruntime: nothing to freeze
+                m.requires_grad_(False).eval()
 
 
 def open_models(bundle: Path, device: torch.device) -> Models:
@@ -94,21 +100,38 @@ def load_mutable_weights(models: Models, weights: dict[str, torch.Tensor], sourc
 # -- objectives ------------------------------------------------------------------------------
 
 
+def _reconstruct(vae: nn.Module, x: torch.Tensor, eps: torch.Tensor):
+    """Encode, draw z = mean + std eps, decode: (posterior, reconstruction in float32)."""
+    from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
+
+    posterior = DiagonalGaussianDistribution(vae.encode(x).latent_dist.parameters.float())
+    return posterior, vae.decode(posterior.mean + posterior.std * eps).sample.float()
+
+
 class VAEObjective(nn.Module):
-    """Geometry VAE: encode, draw z = mean + std eps, decode, `geometry_vae_loss` (in float32)."""
+    """Geometry VAE: reconstruct from a posterior sample, `geometry_vae_loss` (in float32)."""
 
     def __init__(self, vae: nn.Module):
         super().__init__()
         self.vae = vae
 
     def forward(self, x: torch.Tensor, eps: torch.Tensor):
-        from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
-
-        posterior = DiagonalGaussianDistribution(self.vae.encode(x).latent_dist.parameters.float())
-        z = posterior.mean + posterior.std * eps
-        recon = self.vae.decode(z).sample.float()
+        posterior, recon = _reconstruct(self.vae, x, eps)
         out = geometry_vae_loss(recon, x, posterior)
         return out.loss, {"positions": out.positions.detach(), "mask": out.mask.detach(), "kl": out.kl.detach()}
+
+
+class AlbedoVAEObjective(nn.Module):
+    """Albedo VAE: the same, with `albedo_vae_loss` (charts and their edges weigh most)."""
+
+    def __init__(self, vae: nn.Module):
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor):
+        posterior, recon = _reconstruct(self.vae, x, eps)
+        out = albedo_vae_loss(recon, x, mask, posterior)
+        return out.loss, {"albedo": out.albedo.detach(), "kl": out.kl.detach()}
 
 
 class PairObjective(nn.Module):
@@ -143,6 +166,8 @@ def objective(kind: str, models: Models) -> nn.Module:
         models.module(prefix).requires_grad_(True).train()
     if kind == "vae":
         return VAEObjective(models.geometry_vae)
+    if kind == "albedo_vae":
+        return AlbedoVAEObjective(models.albedo_vae)
     if kind == "pair":
         return PairObjective(models.pair)
     return BaseObjective(models.pair.base)
@@ -152,7 +177,7 @@ def set_gradient_checkpointing(kind: str, models: Models, enabled: bool) -> None
     if kind == "pair":
         models.pair.enable_gradient_checkpointing(enabled)
         return
-    module = models.geometry_vae if kind == "vae" else models.pair.base
+    module = models.module(VAE_KINDS.get(kind, "pair.base"))
     module.enable_gradient_checkpointing() if enabled else module.disable_gradient_checkpointing()
 
 
@@ -198,6 +223,9 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device) -> dic
         x = batch["geometry"].to(device)
         (eps,) = _noise(seeds, [latent_shape(models.geometry_vae, res)], device)
         return {"x": x, "eps": eps}
+    if kind == "albedo_vae":
+        (eps,) = _noise(seeds, [latent_shape(models.albedo_vae, res)], device)
+        return {"x": batch["albedo"].to(device), "mask": batch["geometry"][:, -1:].to(device), "eps": eps}
     ctx = models.text.encode(batch["caption"])
     la = latent_shape(models.albedo_vae, res)
     if kind == "base":
@@ -218,13 +246,15 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device) -> dic
 
 
 @torch.no_grad()
-def latent_statistics(models: Models, items, seed: int, stage: int, resolution: int, batch: int, rank: int,
-                      world: int) -> torch.Tensor:
-    """Sum, sum of squares and count (float64, (3,)) of the unscaled posterior samples of this
-    rank's share of the stage stream's first min(SCALE_SAMPLES, objects) positions, unrotated."""
+def latent_statistics(models: Models, kind: str, items, seed: int, stage: int, resolution: int, batch: int,
+                      rank: int, world: int) -> torch.Tensor:
+    """Sum, sum of squares and count (float64, (3,)) of the unscaled posterior samples of the VAE
+    a `kind` stage trains (VAE_KINDS), over this rank's share of the stage stream's first
+    min(SCALE_SAMPLES, objects) positions, unrotated."""
     from gimdiff_cli.train.data import GIMDataset, SampleStream, collate
 
-    vae = models.geometry_vae
+    vae = models.module(VAE_KINDS[kind])
+    key = "geometry" if kind == "vae" else "albedo"
     stream = SampleStream(tuple(items), seed, stage, (0,), 0.0, models.schedule.num_train_timesteps)
     per_rank = max(1, min(SCALE_SAMPLES, len(items)) // world)
     specs = [stream.spec(q) for q in range(rank * per_rank, (rank + 1) * per_rank)]
@@ -233,7 +263,7 @@ def latent_statistics(models: Models, items, seed: int, stage: int, resolution: 
     acc = torch.zeros(3, dtype=torch.float64, device=device)
     for k in range(0, len(specs), batch):
         chunk = collate([data[s] for s in specs[k:k + batch]])
-        x = chunk["geometry"].to(device)
+        x = chunk[key].to(device)
         (eps,) = _noise(chunk["seed"], [latent_shape(vae, resolution)], device)
         posterior = vae.encode(x).latent_dist
         z = (posterior.mean.float() + posterior.std.float() * eps).double()
