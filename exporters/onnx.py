@@ -42,7 +42,7 @@ from typing import Callable
 
 import numpy as np
 
-from exporters.atomic import replace_folder
+from exporters.atomic import atomic_write_bytes, replace_folder
 from gimdiff_cli.errors import InputError
 
 OPSET = 17
@@ -159,6 +159,27 @@ def clip_tokenizer_json(tokenizer_dir: str | os.PathLike, max_length: int = MAX_
 
 
 # -- graphs --------------------------------------------------------------------------------------
+
+def _export_clip_text(src, bundle: Path, index: dict, tmp: Path, say):
+    """tokenizer/tokenizer.json built from vocab.json + merges.txt and checked against
+    transformers' ids; returns the `tokenizers.Tokenizer`. (The text graph itself is exported with
+    the others.)"""
+    from tokenizers import Tokenizer
+
+    (tmp / "text_encoder").mkdir()
+    (tmp / "tokenizer").mkdir()
+    tok_json = clip_tokenizer_json(src.path / index["components"]["tokenizer"])
+    (tmp / "tokenizer" / "tokenizer.json").write_text(tok_json, encoding="utf-8")
+    tok = Tokenizer.from_str(tok_json)
+    ours = np.array([e.ids for e in tok.encode_batch(list(CHECK_PROMPTS))], np.int64)
+    theirs = src.text.tokenizer(list(CHECK_PROMPTS), padding="max_length", max_length=MAX_LENGTH,
+                                truncation=True, return_tensors="np").input_ids
+    if ours.shape != theirs.shape or not np.array_equal(ours, theirs):
+        bad = [p for p, a, b in zip(CHECK_PROMPTS, ours, theirs) if not np.array_equal(a, b)]
+        raise OnnxCheckError(f"{bundle}: tokenizer.json gives other ids than transformers for {bad[:1]!r}")
+    say(f"tokenizer: ids equal transformers' CLIPTokenizer on {len(CHECK_PROMPTS)} prompts")
+    return tok
+
 
 def _wrappers():
     """nn.Module wrappers giving each graph plain tensor inputs and outputs (torch imported here)."""
@@ -280,6 +301,7 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
 
     from gimdiff_cli import __version__
     from gimdiff_cli.models.bundle import FORMAT, FORMAT_VERSION, INDEX, load_bundle, read_index
+    from gimdiff_cli.models.text import SentenceText
 
     say = progress or (lambda line: None)
     bundle, out = Path(bundle), Path(out)
@@ -301,7 +323,8 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
     latent = max(multiple, int(index.get("defaults", {}).get("resolution", 64 * factor)) // factor // multiple * multiple)
     small = max(multiple, latent // 2 // multiple * multiple)
     width = int(src.text.width)
-    vocab_size = int(src.text.model.config.vocab_size)
+    sentence = isinstance(src.text, SentenceText)  # already ONNX: copied, not exported
+    tokens = int(src.text.tokens) if sentence else MAX_LENGTH
     rng = np.random.default_rng(seed)
     TextGraph, PairGraph, DecoderGraph = _wrappers()
 
@@ -314,23 +337,14 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would otherwise become the bundle's mode
     try:
-        for name in ("text_encoder", "pair", "albedo_vae", "geometry_vae", "tokenizer", "scheduler"):
+        for name in ("pair", "albedo_vae", "geometry_vae", "scheduler"):
             (tmp / name).mkdir()
         graphs, checks = {}, []
-
-        # tokenizer: built from vocab.json + merges.txt, checked against transformers' ids
-        from tokenizers import Tokenizer
-
-        tok_json = clip_tokenizer_json(src.path / index["components"]["tokenizer"])
-        (tmp / "tokenizer" / "tokenizer.json").write_text(tok_json, encoding="utf-8")
-        tok = Tokenizer.from_str(tok_json)
-        ours = np.array([e.ids for e in tok.encode_batch(list(CHECK_PROMPTS))], np.int64)
-        theirs = src.text.tokenizer(list(CHECK_PROMPTS), padding="max_length", max_length=MAX_LENGTH,
-                                    truncation=True, return_tensors="np").input_ids
-        if ours.shape != theirs.shape or not np.array_equal(ours, theirs):
-            bad = [p for p, a, b in zip(CHECK_PROMPTS, ours, theirs) if not np.array_equal(a, b)]
-            raise OnnxCheckError(f"{bundle}: tokenizer.json gives other ids than transformers for {bad[:1]!r}")
-        say(f"tokenizer: ids equal transformers' CLIPTokenizer on {len(CHECK_PROMPTS)} prompts")
+        if sentence:
+            shutil.copytree(src.text.folder, tmp / "text_encoder")
+            say(f"text encoder: {src.text.folder} copied (an ONNX sentence encoder already)")
+        else:
+            tok = _export_clip_text(src, bundle, index, tmp, say)
 
         def run(graph, module, reference, args, file, inputs, outputs, axes, cases, graph_dtype, extra=None):
             path = tmp / file
@@ -346,20 +360,21 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
             graphs[graph] = {"file": file, "dtype": graph_dtype, "inputs": list(inputs), "outputs": list(outputs),
                              "external_data": side, "max_abs_error": check.max_abs_error, **(extra or {})}
 
-        # text encoder (float32 always)
-        text = TextGraph(src.text.model)
-        ids = np.array([e.ids for e in tok.encode_batch(["", "a red mushroom"])], np.int64)
-        run("text_encoder", text, text, (torch.from_numpy(ids),), "text_encoder/model.onnx", TEXT_INPUTS,
-            TEXT_OUTPUTS, _dynamic(TEXT_INPUTS + TEXT_OUTPUTS, {0: "batch"}),
-            [{"input_ids": ids}, {"input_ids": rng.integers(0, vocab_size, (3, MAX_LENGTH), dtype=np.int64)}],
-            "float32")
+        if not sentence:  # CLIP text encoder, float32 always
+            text = TextGraph(src.text.model)
+            ids = np.array([e.ids for e in tok.encode_batch(["", "a red mushroom"])], np.int64)
+            vocab_size = int(src.text.model.config.vocab_size)
+            run("text_encoder", text, text, (torch.from_numpy(ids),), "text_encoder/model.onnx", TEXT_INPUTS,
+                TEXT_OUTPUTS, _dynamic(TEXT_INPUTS + TEXT_OUTPUTS, {0: "batch"}),
+                [{"input_ids": ids}, {"input_ids": rng.integers(0, vocab_size, (3, MAX_LENGTH), dtype=np.int64)}],
+                "float32")
 
         # the pair, as one graph
         def pair_case(b, size):
             return {"sample_albedo": rng.standard_normal((b, ca, size, size), dtype=np.float32),
                     "sample_geometry": rng.standard_normal((b, cg, size, size), dtype=np.float32),
                     "timestep": rng.integers(0, 1000, (b,), dtype=np.int64),
-                    "encoder_hidden_states": rng.standard_normal((b, MAX_LENGTH, width), dtype=np.float32)}
+                    "encoder_hidden_states": rng.standard_normal((b, tokens, width), dtype=np.float32)}
 
         tdt = torch.float16 if fp16 else torch.float32
         trace = {k: torch.from_numpy(v).to(tdt) if v.dtype.kind == "f" else torch.from_numpy(v)
@@ -387,12 +402,13 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
                     if k not in ("format", "format_version", "backend", "created_by", "components")}
         new_index = {"format": FORMAT, "format_version": FORMAT_VERSION, "backend": "onnx",
                      "created_by": f"gimdiff {__version__}",
-                     "components": {c: c for c in ("pair", "albedo_vae", "geometry_vae", "text_encoder",
-                                                   "tokenizer", "scheduler")},
+                     "components": {**{c: c for c in ("pair", "albedo_vae", "geometry_vae", "text_encoder",
+                                                     "scheduler")}, "tokenizer": "text_encoder" if sentence else "tokenizer"},
                      **settings,
                      "onnx": {"opset": opset, "dtype": dtype, "exporter": f"torch.onnx legacy (torch {torch.__version__})",
-                              "exported_from": str(bundle), "max_length": MAX_LENGTH, "text_width": width,
-                              "latent_multiple": multiple, "tokenizer": "tokenizer/tokenizer.json",
+                              "exported_from": str(bundle), "max_length": tokens, "text_width": width,
+                              "latent_multiple": multiple,
+                              "tokenizer": "text_encoder/tokenizer.json" if sentence else "tokenizer/tokenizer.json",
                               "graphs": graphs}}
         (tmp / INDEX).write_text(json.dumps(new_index, indent=2, sort_keys=True), encoding="utf-8")
         replace_folder(tmp, out)
@@ -400,3 +416,35 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return OnnxExport(path=out, dtype=dtype, opset=opset, checks=checks)
+
+
+def store_initializers_fp16(path: str | os.PathLike, min_elements: int = 16) -> int:
+    """Rewrite a float32 graph so that its large weights are stored as float16 and cast back to
+    float32 when the session is created (onnxruntime folds the Casts): the file halves, the
+    arithmetic stays float32. Exact when the weights are already float16 values (the default
+    model's are, so torch and ONNX compute with identical numbers). Returns the bytes saved."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    path = Path(path)
+    model = onnx.load(str(path))
+    graph = model.graph
+    keep, casts, saved = [], [], 0
+    for init in graph.initializer:
+        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < min_elements:
+            keep.append(init)
+            continue
+        values = numpy_helper.to_array(init)
+        half = values.astype(np.float16)
+        keep.append(numpy_helper.from_array(half, f"{init.name}__fp16"))
+        casts.append(helper.make_node("Cast", [f"{init.name}__fp16"], [init.name], to=TensorProto.FLOAT,
+                                      name=f"{init.name}__cast"))
+        saved += values.nbytes - half.nbytes
+    del graph.initializer[:]
+    graph.initializer.extend(keep)
+    nodes = casts + list(graph.node)  # the casts first: the graph stays topologically sorted
+    del graph.node[:]
+    graph.node.extend(nodes)
+    onnx.checker.check_model(model)
+    atomic_write_bytes(path, model.SerializeToString())
+    return saved

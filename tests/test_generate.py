@@ -106,11 +106,16 @@ def test_empty_surface_still_saves_the_gim_and_fails(tmp_path):
     assert not (tmp_path / "m.glb").exists()
 
 
-def test_generate_without_a_model_is_a_usage_error(tmp_path):
+def test_generate_without_a_model_uses_the_embedded_one(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "GIMDIFF_MODEL"}
-    out = subprocess.run([sys.executable, "-m", "gimdiff_cli", "generate", "x", "-o", str(tmp_path / "m.glb")],
+    out = subprocess.run([sys.executable, "-m", "gimdiff_cli", "generate", "a red mug", "-o", str(tmp_path / "m.glb")],
                          capture_output=True, text=True, env={**env, "PYTHONPATH": str(REPO)}, timeout=120)
-    assert out.returncode == 2 and "no model" in out.stderr
+    shipped = REPO / "gimdiff_cli" / "assets" / "default_model" / "onnx" / "gimdiff_bundle.json"
+    if shipped.is_file():
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert out.stdout.splitlines() == [str(tmp_path / "m.glb")] and "default_model/onnx" in out.stderr
+    else:
+        assert out.returncode == 1 and "embedded default model is missing" in out.stderr, out.stderr
 
 
 def test_bundle_problems_are_named(tmp_path):

@@ -21,7 +21,7 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               callback=output_suffix(MESH_SUFFIXES), help="OUT.glb or OUT.obj.")
 @click.option("--model", envvar="GIMDIFF_MODEL", type=click.Path(exists=True, file_okay=False),
-              help="A gimdiff bundle folder (default: $GIMDIFF_MODEL).")
+              help="A gimdiff bundle folder (default: $GIMDIFF_MODEL, else the embedded default model).")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--steps", type=click.IntRange(1, 1000), help="Sampling steps (bundle default).")
 @click.option("--guidance", type=float, help="Classifier-free guidance scale (bundle default).")
@@ -55,8 +55,10 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
     from gimdiff_cli.preview import gim_figure
     from gimdiff_cli.runtime import open_backend
 
-    if model is None:
-        raise click.UsageError("no model: pass --model BUNDLE or set GIMDIFF_MODEL")
+    if model is None:  # the small model shipped in the package (docs/default-model.md)
+        from gimdiff_cli.models.default import default_model
+
+        model = default_model(backend)
     if bool(ip_adapter) != bool(style_image):
         raise click.UsageError("--ip-adapter and --style-image go together")
     start = time.perf_counter()

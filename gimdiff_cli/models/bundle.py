@@ -70,7 +70,7 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
     from diffusers import AutoencoderKL
 
     from gimdiff_cli.models.pair import CollaborativeUNet
-    from gimdiff_cli.models.text import CLIPText
+    from gimdiff_cli.models.text import open_text_encoder
     from gimdiff_cli.models.weights import load_weights, read_config
 
     path = Path(path)
@@ -95,7 +95,7 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
         if dtype != torch.float32:  # (diffusers warns on any .to(dtype), even a no-op one)
             vae = vae.to(dtype=dtype)
         vaes.append(vae.eval().requires_grad_(False))
-    text = CLIPText.from_folders(comp["text_encoder"], comp["tokenizer"], device=device, dtype=dtype)
+    text = open_text_encoder(comp["text_encoder"], comp["tokenizer"], device=device, dtype=dtype)
     sched_path = comp["scheduler"] / "scheduler_config.json"
     if not sched_path.is_file():
         raise InputError(f"{sched_path}: missing")
@@ -104,10 +104,15 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
                        scheduler_config=json.loads(sched_path.read_text()))
 
 
-def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text_model, tokenizer_dir: Path,
+def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text_model, tokenizer_dir: Path | None,
                 scheduler_config: dict, settings: dict) -> Path:
     """Write a torch bundle to `path` atomically (a temporary folder renamed into place; an
-    existing bundle there is replaced only once the new one is complete)."""
+    existing bundle there is replaced only once the new one is complete).
+
+    text_model: a transformers CLIP text model (saved as safetensors, its tokenizer files copied
+    from `tokenizer_dir`), or a `models.text.SentenceText` (its folder copied as text_encoder/,
+    which is the tokenizer component too; `tokenizer_dir` unused)."""
+    from gimdiff_cli.models.text import SentenceText
     from gimdiff_cli.models.weights import save_weights
 
     path = Path(path)
@@ -122,15 +127,20 @@ def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text
         component("pair", pair.config, pair)
         component("albedo_vae", _plain(albedo_vae.config), albedo_vae)
         component("geometry_vae", _plain(geometry_vae.config), geometry_vae)
-        component("text_encoder", text_model.config.to_dict(), text_model)
-        (tmp / "tokenizer").mkdir()
-        for f in Path(tokenizer_dir).iterdir():
-            if f.is_file() and f.suffix in (".json", ".txt"):
-                shutil.copy2(f, tmp / "tokenizer" / f.name)
+        components = {c: c for c in COMPONENTS}
+        if isinstance(text_model, SentenceText):
+            shutil.copytree(text_model.folder, tmp / "text_encoder")
+            components["tokenizer"] = "text_encoder"
+        else:
+            component("text_encoder", text_model.config.to_dict(), text_model)
+            (tmp / "tokenizer").mkdir()
+            for f in Path(tokenizer_dir).iterdir():
+                if f.is_file() and f.suffix in (".json", ".txt"):
+                    shutil.copy2(f, tmp / "tokenizer" / f.name)
         (tmp / "scheduler").mkdir()
         (tmp / "scheduler" / "scheduler_config.json").write_text(json.dumps(scheduler_config, indent=2, sort_keys=True))
         index = {"format": FORMAT, "format_version": FORMAT_VERSION, "backend": "torch",
-                 "created_by": f"gimdiff {__version__}", "components": {c: c for c in COMPONENTS}, **settings}
+                 "created_by": f"gimdiff {__version__}", "components": components, **settings}
         (tmp / INDEX).write_text(json.dumps(index, indent=2, sort_keys=True))
         replace_folder(tmp, path)
     except BaseException:

@@ -2,7 +2,9 @@
 
 The SD folder gives the frozen base UNet, its VAE (the albedo VAE), text encoder, tokenizer and
 scheduler; the geometry branch (an architectural clone) and the geometry VAE are fresh, randomly
-initialised (seeded), and the exchange layers are zero, ready for `gimdiff train`. Context width,
+initialised (seeded), and the exchange layers are zero, ready for `gimdiff train`. The text encoder
+may instead be a sentence-onnx folder (models/text.py; the default model's), which needs no
+tokenizer folder beside it. Context width,
 heads, projection type and prediction type are read from the folder's configs, so SD 1.x- and
 SD 2.x-style folders both work; nothing is assumed.
 """
@@ -23,7 +25,12 @@ def check_sd_folder(sd_dir: Path) -> dict:
     index = sd_dir / "model_index.json"
     if not index.is_file():
         raise InputError(f"{index}: missing (want a diffusers-format Stable Diffusion folder)")
+    from gimdiff_cli.models.text import SENTENCE_KIND, text_kind  # (torch: not at import)
+
+    sentence = (sd_dir / "text_encoder" / "config.json").is_file() and text_kind(sd_dir / "text_encoder") == SENTENCE_KIND
     for name in SD_COMPONENTS:
+        if name == "tokenizer" and sentence:
+            continue  # the sentence encoder's folder holds its tokenizer
         if not (sd_dir / name).is_dir():
             raise InputError(f"{sd_dir / name}: missing (a Stable Diffusion folder has {', '.join(SD_COMPONENTS)})")
     sched = sd_dir / "scheduler" / "scheduler_config.json"
@@ -54,6 +61,7 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     from gimdiff_cli.models.bundle import save_bundle
     from gimdiff_cli.models.geometry_vae import make_geometry_vae, vae_scale_factor
     from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.text import SENTENCE_KIND, SentenceText, text_kind
     from gimdiff_cli.models.weights import load_weights, read_config
 
     sd_dir = Path(sd_dir)
@@ -62,12 +70,15 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     load_weights(base, sd_dir / "unet")
     albedo_vae = AutoencoderKL.from_config(read_config(sd_dir / "vae"))
     load_weights(albedo_vae, sd_dir / "vae")
-    text_config = {k: v for k, v in read_config(sd_dir / "text_encoder").items() if not k.startswith("_")}
-    text = CLIPTextModel(CLIPTextConfig(**text_config))
-    load_weights(text, sd_dir / "text_encoder")
-    for name in ("vocab.json", "merges.txt"):
-        if not (sd_dir / "tokenizer" / name).is_file():
-            raise InputError(f"{sd_dir / 'tokenizer' / name}: missing")
+    if text_kind(sd_dir / "text_encoder") == SENTENCE_KIND:
+        text = SentenceText(sd_dir / "text_encoder")
+    else:
+        text_config = {k: v for k, v in read_config(sd_dir / "text_encoder").items() if not k.startswith("_")}
+        text = CLIPTextModel(CLIPTextConfig(**text_config))
+        load_weights(text, sd_dir / "text_encoder")
+        for name in ("vocab.json", "merges.txt"):
+            if not (sd_dir / "tokenizer" / name).is_file():
+                raise InputError(f"{sd_dir / 'tokenizer' / name}: missing")
     torch.manual_seed(seed)  # the fresh geometry branch and VAE are reproducible
     pair = CollaborativeUNet.from_base(base, geometry_channels=latent_channels,
                                        geometry_cross_attention=geometry_cross_attention)

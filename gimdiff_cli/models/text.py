@@ -2,7 +2,10 @@
 
 `CLIPText` is a Stable Diffusion folder's own CLIP text encoder and tokenizer (SD 1.x: CLIP
 ViT-L, 768-d; SD 2.x: OpenCLIP ViT-H, 1024-d), giving the last hidden state as SD's UNet expects.
-The default model (issue 7) plugs its own encoder in behind the same interface.
+`SentenceText` is the embedded default model's pretrained sentence encoder (all-MiniLM-L6-v2 as an
+int8 ONNX graph, models/sentence_text.py), which runs in onnxruntime on both backends: one folder
+(`model.onnx`, `tokenizer.json`, `config.json` with "kind": "sentence-onnx") serves as both the
+text_encoder and the tokenizer component. `open_text_encoder` picks by that config.
 """
 
 from __future__ import annotations
@@ -13,7 +16,10 @@ from typing import Protocol
 import torch
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.models.sentence_text import KIND as SENTENCE_KIND, folder_kind as text_kind
 from gimdiff_cli.models.weights import load_weights, read_config
+
+__all__ = ["SENTENCE_KIND", "CLIPText", "SentenceText", "TextEncoder", "open_text_encoder", "text_kind"]
 
 
 class TextEncoder(Protocol):
@@ -21,6 +27,34 @@ class TextEncoder(Protocol):
 
     def encode(self, prompts: list[str]) -> torch.Tensor:
         """prompts -> (B, tokens, width) float embeddings on the encoder's device."""
+
+
+def open_text_encoder(text_dir: Path, tokenizer_dir: Path | None, device: str = "cpu",
+                      dtype: torch.dtype = torch.float32) -> "CLIPText | SentenceText":
+    """The text encoder a component folder holds (`text_kind`)."""
+    if text_kind(text_dir) == SENTENCE_KIND:
+        return SentenceText(text_dir, device=device, dtype=dtype)
+    if tokenizer_dir is None:
+        raise InputError(f"{text_dir}: a CLIP text encoder needs its tokenizer folder")
+    return CLIPText.from_folders(text_dir, tokenizer_dir, device=device, dtype=dtype)
+
+
+class SentenceText:
+    """A sentence-onnx folder's encoder for torch callers: onnxruntime inside, torch tensors out.
+    It is frozen by construction (no torch parameters); `folder` is what bundles copy."""
+
+    def __init__(self, folder: Path, device: str = "cpu", dtype: torch.dtype = torch.float32) -> None:
+        from gimdiff_cli.models.sentence_text import SentenceEncoder
+
+        self.folder = Path(folder)
+        self.encoder = SentenceEncoder(self.folder)
+        self.width = int(self.encoder.width)
+        self.tokens = int(self.encoder.tokens)
+        self.device, self.dtype = device, dtype
+
+    def encode(self, prompts: list[str]) -> torch.Tensor:
+        """prompts -> (B, tokens, width) on the encoder's device and dtype."""
+        return torch.from_numpy(self.encoder.encode(list(prompts))).to(device=self.device, dtype=self.dtype)
 
 
 class CLIPText:

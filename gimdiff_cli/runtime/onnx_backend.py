@@ -69,6 +69,17 @@ def session_options(threads: int | None = None, spinning: bool | None = None):
     return options
 
 
+def _clip_tokenizer(tok_file: Path):
+    from tokenizers import Tokenizer
+
+    if not tok_file.is_file():
+        raise InputError(f"{tok_file}: missing")
+    try:
+        return Tokenizer.from_file(str(tok_file))
+    except Exception as e:  # tokenizers raises plain Exception on bad JSON
+        raise InputError(f"{tok_file}: not a tokenizers file ({e})") from None
+
+
 class OnnxBackend:
     """An ONNX bundle's graphs as onnxruntime sessions, behind the backend interface."""
 
@@ -96,9 +107,9 @@ class OnnxBackend:
     def open(cls, path: str | os.PathLike, device: str = "auto", dtype: str = "auto",
              threads: int | None = None) -> "OnnxBackend":
         import onnxruntime as ort
-        from tokenizers import Tokenizer
 
         from gimdiff_cli.models.bundle import INDEX, read_index
+        from gimdiff_cli.models.sentence_text import KIND as SENTENCE_KIND, SentenceEncoder, folder_kind
 
         path = Path(path)
         index = read_index(path)
@@ -116,7 +127,12 @@ class OnnxBackend:
         providers = pick_providers(device, ort.get_available_providers())
         options = session_options(threads)
         sessions = {}
-        for name in ("text_encoder", "pair", "albedo_vae", "geometry_vae"):
+        text_dir = path / index["components"]["text_encoder"]
+        sentence = folder_kind(text_dir) == SENTENCE_KIND
+        if sentence:  # the default model's encoder: its own ONNX folder, tokenizer inside
+            sessions["text_encoder"] = SentenceEncoder(text_dir, threads=threads)
+        for name in ("pair", "albedo_vae", "geometry_vae") if sentence else ("text_encoder", "pair", "albedo_vae",
+                                                                              "geometry_vae"):
             graph = graphs.get(name)
             if graph is None:
                 raise InputError(f"{path / INDEX}: lists no {name} graph")
@@ -129,19 +145,15 @@ class OnnxBackend:
                 sessions[name] = ort.InferenceSession(str(f), options, providers=providers)
             except Exception as e:  # onnxruntime raises its own exception types, one per failure kind
                 raise InputError(f"{f}: onnxruntime cannot load it ({str(e).splitlines()[0][:300]})") from None
-        tok_file = path / info.get("tokenizer", "tokenizer/tokenizer.json")
-        if not tok_file.is_file():
-            raise InputError(f"{tok_file}: missing")
-        try:
-            tokenizer = Tokenizer.from_file(str(tok_file))
-        except Exception as e:  # tokenizers raises plain Exception on bad JSON
-            raise InputError(f"{tok_file}: not a tokenizers file ({e})") from None
+        tokenizer = None if sentence else _clip_tokenizer(path / info.get("tokenizer", "tokenizer/tokenizer.json"))
         provider = sessions["pair"].get_providers()[0]  # what it got: CUDA may have fallen back to CPU
         return cls(path, index, sessions["text_encoder"], sessions["pair"], sessions["albedo_vae"],
                    sessions["geometry_vae"], tokenizer, provider)
 
     def encode_text(self, prompts: list[str]) -> np.ndarray:
-        """prompts -> (B, 77, D) embeddings, in the pair's input dtype."""
+        """prompts -> (B, tokens, D) embeddings (CLIP: 77 tokens), in the pair's input dtype."""
+        if self._tokenizer is None:  # a SentenceEncoder
+            return self._text.encode(list(prompts)).astype(self._dtypes["pair"], copy=False)
         ids = np.array([e.ids for e in self._tokenizer.encode_batch(list(prompts))], dtype=np.int64)
         (hidden,) = self._text.run(None, {"input_ids": ids})
         return hidden.astype(self._dtypes["pair"], copy=False)

@@ -158,7 +158,8 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
                              "stages": [{"kind": s.kind, "resolution": s.resolution, "steps": s.steps,
                                          "batch_size": s.batch_size} for s in stages_cfg]}}
     return save_bundle(path, pair=models.pair, albedo_vae=models.albedo_vae, geometry_vae=models.geometry_vae,
-                       text_model=models.text.model, tokenizer_dir=models.bundle / models.index["components"]["tokenizer"],
+                       text_model=getattr(models.text, "model", models.text),  # CLIPText.model, or a SentenceText
+                       tokenizer_dir=models.bundle / models.index["components"]["tokenizer"],
                        scheduler_config=models.scheduler_config, settings=settings)
 
 

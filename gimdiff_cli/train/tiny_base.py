@@ -37,23 +37,31 @@ def write_tiny_tokenizer(folder: Path) -> Path:
 
 def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", context: int | None = None,
                   unet_channels: tuple[int, ...] = (32, 64), layers_per_block: int = 1, all_cross_attention: bool = False,
-                  vae_channels: tuple[int, ...] = (16, 32), text_layers: int = 2, sample_size: int = 16) -> Path:
+                  vae_channels: tuple[int, ...] = (16, 32), text_layers: int = 2, sample_size: int = 16,
+                  text_encoder: str | Path | None = None, head_width: int = 16) -> Path:
     """Write a tiny SD-shaped folder at `path` (replacing its components) and return the path.
 
     style "sd21": linear projections, per-block head counts, zero-SNR v-prediction (the default,
     and what `gimdiff train` trains from); "sd15": conv projections, one head width, epsilon
     prediction (as SD 1.5). `context` defaults to 48 (sd21) or 32 (sd15). The other arguments
-    size the UNet (`all_cross_attention` puts cross-attention in every level), the VAE and the
-    text encoder, for benchmarks that want compute to dominate.
+    size the UNet (`all_cross_attention` puts cross-attention in every level; `head_width`
+    channels per attention head), the VAE and the text encoder, for benchmarks that want compute
+    to dominate. `text_encoder`: a sentence-onnx folder (models/text.py) to copy in as the
+    pretrained text encoder instead of a random CLIP one (the default model's); the context width
+    is then its width, and no tokenizer folder is written.
     """
     import torch
     from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel
 
     if style not in ("sd15", "sd21"):
         raise ValueError(f"style {style!r}: want sd15 or sd21")
     path = Path(path)
     torch.manual_seed(seed)
+    if text_encoder is not None:
+        from gimdiff_cli.models.sentence_text import SentenceConfig
+
+        context = SentenceConfig.from_dict(json.loads((Path(text_encoder) / "config.json").read_text()),
+                                           Path(text_encoder) / "config.json").width
     context = context or (CONTEXT_WIDTH if style == "sd21" else 32)
     levels = len(unet_channels)
     down = ("CrossAttnDownBlock2D",) * levels if all_cross_attention else ("CrossAttnDownBlock2D",) * (levels - 1) + ("DownBlock2D",)
@@ -62,7 +70,7 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
         sample_size=sample_size, in_channels=4, out_channels=4, layers_per_block=layers_per_block,
         block_out_channels=tuple(unet_channels), down_block_types=down, up_block_types=up,
         cross_attention_dim=context, norm_num_groups=min(32, unet_channels[0] // 4),
-        attention_head_dim=8 if style == "sd15" else tuple(max(1, c // 16) for c in unet_channels),
+        attention_head_dim=8 if style == "sd15" else tuple(max(1, c // head_width) for c in unet_channels),
         use_linear_projection=style == "sd21",
     )
     vae = AutoencoderKL(
@@ -70,12 +78,6 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
         down_block_types=("DownEncoderBlock2D",) * len(vae_channels), up_block_types=("UpDecoderBlock2D",) * len(vae_channels),
         norm_num_groups=min(32, vae_channels[0] // 2), sample_size=sample_size * 2 ** (len(vae_channels) - 1),
     )
-    write_tiny_tokenizer(path / "tokenizer")
-    vocab = json.loads((path / "tokenizer" / "vocab.json").read_text())
-    text = CLIPTextModel(CLIPTextConfig(
-        vocab_size=len(vocab), hidden_size=context, intermediate_size=2 * context, num_hidden_layers=text_layers,
-        num_attention_heads=4, max_position_embeddings=77, projection_dim=context,
-        bos_token_id=0, eos_token_id=1, pad_token_id=1))
     common = dict(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012, clip_sample=False,
                   set_alpha_to_one=False)
     if style == "sd21":
@@ -85,6 +87,34 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
         sched = DDIMScheduler(prediction_type="epsilon", **common)
     unet.save_pretrained(path / "unet")
     vae.save_pretrained(path / "vae")
+    sched.save_pretrained(path / "scheduler")
+    components = {"unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
+                  "scheduler": ["diffusers", "DDIMScheduler"]}
+    if text_encoder is not None:
+        import shutil
+
+        shutil.rmtree(path / "text_encoder", ignore_errors=True)
+        shutil.rmtree(path / "tokenizer", ignore_errors=True)
+        shutil.copytree(text_encoder, path / "text_encoder")
+        components["text_encoder"] = ["gimdiff", "SentenceEncoder"]
+    else:
+        _write_tiny_clip(path, context, text_layers)
+        components.update(text_encoder=["transformers", "CLIPTextModel"], tokenizer=["transformers", "CLIPTokenizer"])
+    (path / "model_index.json").write_text(json.dumps({
+        "_class_name": "StableDiffusionPipeline", "_diffusers_version": "0.43.0", **components}, indent=2))
+    return path
+
+
+def _write_tiny_clip(path: Path, context: int, text_layers: int) -> None:
+    """A random CLIP text encoder over the single-character tokenizer."""
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    write_tiny_tokenizer(path / "tokenizer")
+    vocab = json.loads((path / "tokenizer" / "vocab.json").read_text())
+    text = CLIPTextModel(CLIPTextConfig(
+        vocab_size=len(vocab), hidden_size=context, intermediate_size=2 * context, num_hidden_layers=text_layers,
+        num_attention_heads=4, max_position_embeddings=77, projection_dim=context,
+        bos_token_id=0, eos_token_id=1, pad_token_id=1))
     from transformers.utils import logging as hf_logging
 
     bar = hf_logging.is_progress_bar_enabled()
@@ -94,10 +124,3 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
     finally:
         if bar:
             hf_logging.enable_progress_bar()
-    sched.save_pretrained(path / "scheduler")
-    (path / "model_index.json").write_text(json.dumps({
-        "_class_name": "StableDiffusionPipeline", "_diffusers_version": "0.43.0",
-        "unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
-        "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
-        "scheduler": ["diffusers", "DDIMScheduler"]}, indent=2))
-    return path

@@ -1,0 +1,35 @@
+# The embedded default model (docs/default-model.md): the paper's recipe in miniature, on a CPU.
+#
+#   python -m gimdiff_cli.train.default_data runs/default      # synth -> convert (64 px) -> tiny SD-shaped base
+#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below
+#   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
+#
+# Relative paths are taken from the working directory (run from the repository root).
+
+data:
+  path: runs/default/gims         # `gimdiff convert` of `gimdiff synth all` at 64 px, captions joined
+  rotations: [0]                  # synth atlases share a layout per category: rotating them only makes a tiny model's task harder
+  num_workers: 0
+
+base:
+  path: runs/default/tiny_sd      # UNet (32, 64, 128), VAE factor 4, the MiniLM sentence encoder (default_data.py)
+
+stages:
+  # Geometry VAE, then the base's own VAE (it starts random: a base made from scratch).
+  - {kind: vae,        resolution: 64, batch_size: 16, steps: 1200, lr: 1.0e-3, warmup: 50}
+  - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 800,  lr: 1.0e-3, warmup: 50}
+  # The base: text -> albedo latents, trained here and then frozen (it stands in for Stable Diffusion).
+  - {kind: base,       resolution: 64, batch_size: 32, steps: 2500, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
+  # The method: frozen base, geometry branch + exchange layers, loss on both latents.
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 2500, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
+
+precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
+ema: {enabled: true, decay: 0.999}
+checkpoint_every: 250
+keep_checkpoints: 2
+log_every: 50
+seed: 0
+caption_dropout: 0.1
+validation: {prompts: [a red mushroom with white spots, a blue mug], every: 100000, steps: 20, guidance: 5.0}
+gradient_checkpointing: false
+compile: false
