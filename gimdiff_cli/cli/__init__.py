@@ -23,6 +23,7 @@ COMMANDS = {
     "info": "gimdiff_cli.cli.info:info",
     "init-model": "gimdiff_cli.cli.init_model:init_model",
     "render": "gimdiff_cli.cli.render:render",
+    "synth": "gimdiff_cli.cli.synth:synth",
     "train": "gimdiff_cli.cli.train:train",
 }
 
