@@ -278,6 +278,19 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path, sam
         assert a["scaling_factor"] == b["scaling_factor"] and a["shift_factor"] == b["shift_factor"]
 
 
+def test_resume_at_a_stage_boundary_names_config_changes(tmp_path, sample):
+    """A checkpoint that ends a stage (the next starts fresh) still compares the configs."""
+    from gimdiff_cli.train.loop import train
+
+    cfg = short(sample, "stages.3.steps=2")
+    train(cfg, tmp_path / "run")
+    events = []
+    train(apply_override(cfg, "log_every=2"), tmp_path / "run", resume=True, callback=events.append)
+    texts = [e.get("text", "") for e in events]
+    assert any("config differs from the checkpoint's in log_every" in t for t in texts), texts
+    assert events[-1]["type"] == "done"
+
+
 def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 

@@ -53,8 +53,11 @@ def _share_text_encoder(bundle: Path, shared: Path) -> None:
     index_path.write_text(json.dumps(index, indent=2, sort_keys=True))
 
 
-def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=print) -> Path:
-    """A trained torch bundle (with a sentence-onnx text encoder) -> the default-model folder."""
+def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=print,
+         defaults: dict | None = None) -> Path:
+    """A trained torch bundle (with a sentence-onnx text encoder) -> the default-model folder.
+    `defaults` overrides the bundle's generation defaults (steps, guidance, ...), as measured by
+    benchmarks/eval_default.py."""
     import torch
 
     from exporters.onnx import export_onnx, store_initializers_fp16
@@ -73,6 +76,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
             module.to(torch.float16)  # stored as float16; both forms load these exact values as float32
         settings = {k: v for k, v in src.index.items()
                     if k not in ("format", "format_version", "backend", "created_by", "components")}
+        settings["defaults"] = {**settings.get("defaults", {}), **(defaults or {})}
         save_bundle(tmp / "torch", pair=src.pair, albedo_vae=src.albedo_vae, geometry_vae=src.geometry_vae,
                     text_model=src.text, tokenizer_dir=None, scheduler_config=src.scheduler_config,
                     settings={**settings, "weights_dtype": "float16"})
@@ -103,8 +107,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Make the embedded default model from a trained torch bundle.")
     ap.add_argument("trained", type=Path, help="RUN_DIR/model of `gimdiff train configs/default.yaml`")
     ap.add_argument("--out", type=Path, default=ASSETS)
+    ap.add_argument("--steps", type=int, help="default sampler steps of the shipped model")
+    ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
     args = ap.parse_args(argv)
-    out = ship(args.trained, args.out)
+    defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance)) if v is not None}
+    out = ship(args.trained, args.out, defaults=defaults)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")
     print(f"{out}: {folder_size(out) / 2**20:.1f} MiB in all")

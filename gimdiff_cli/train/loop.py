@@ -154,10 +154,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
                 models.module(name).register_to_config(**state[name])
         ckpt.set_rng_state(state["rng"])
         stage_i, stage_step = state["stage"], state["stage_step"]
+        changed = differences(state["config"], cfg.to_dict())
         if state["stage_done"]:
             stage_i, stage_step, state = stage_i + 1, 0, None
         emit({"type": "message", "text": f"resuming from {latest} (step {ckpt.step_of(latest)})"})
-        changed = differences(state["config"], cfg.to_dict())
         if changed:
             emit({"type": "message", "text": f"warning: the config differs from the checkpoint's in {', '.join(changed)}"})
     elif resume:
