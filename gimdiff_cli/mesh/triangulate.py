@@ -166,15 +166,10 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
     if max_faces is not None:  # after stitching: decimation keeps borders where it can
         from gimdiff_cli.mesh.decimate import decimate
 
-        from gimdiff_cli.mesh.stitch import TOLERANCE, spacing
-
         before = _open_length(mesh) if stitch else 0.0
-        step = spacing(mesh)
         mesh = decimate(mesh, max_faces)
         if stitch and _open_length(mesh) > 1.05 * before:
-            # A budget too small for the borders frees some: zipper again at the full mesh's
-            # spacing (the coarse mesh's own would snap across whole faces and collapse them).
-            mesh = zipper(mesh, tolerance=TOLERANCE * step)
+            mesh = zipper(mesh)  # a small budget had to simplify borders too: zipper the coarser seams
     if merge_parts:
         mesh = mesh.merged()
     return mesh.with_normals(crease_angle) if normals else mesh
