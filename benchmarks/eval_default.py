@@ -261,11 +261,9 @@ def main() -> None:
                 row = {"prompt": prompt, "category": category, "colour": colour, "seed": seed,
                        "parts": len(mesh.parts), "faces": mesh.num_faces}
                 if mesh.parts:
-                    verts = np.concatenate([p.vertices for p in mesh.parts])
-                    offsets = np.cumsum([0] + [len(p.vertices) for p in mesh.parts])
-                    faces = np.concatenate([p.faces + o for p, o in zip(mesh.parts, offsets)])
+                    whole = mesh.merged().parts[0]
                     row["nearest"], row["distance"] = nearest_category(
-                        normalised(surface_samples(verts, faces, POINTS, seed)), refs)
+                        normalised(surface_samples(whole.vertices.astype(np.float64), whole.faces, POINTS, seed)), refs)
                     row["valid"], row["problem"] = glb_ok(glb_bytes(mesh), Path(tmp), f"{n}_{seed}")
                     row["handle_apart"] = handle_apart(mesh) if category == "mug" else None
                 else:

@@ -300,7 +300,7 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
     import torch
 
     from gimdiff_cli import __version__
-    from gimdiff_cli.models.bundle import FORMAT, FORMAT_VERSION, INDEX, load_bundle, read_index
+    from gimdiff_cli.models.bundle import FORMAT, FORMAT_VERSION, INDEX, bundle_settings, load_bundle, read_index
     from gimdiff_cli.models.text import SentenceText
 
     say = progress or (lambda line: None)
@@ -398,8 +398,7 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
 
         (tmp / "scheduler" / "scheduler_config.json").write_text(
             json.dumps(src.scheduler_config, indent=2, sort_keys=True), encoding="utf-8")
-        settings = {k: v for k, v in index.items()
-                    if k not in ("format", "format_version", "backend", "created_by", "components")}
+        settings = bundle_settings(index)
         new_index = {"format": FORMAT, "format_version": FORMAT_VERSION, "backend": "onnx",
                      "created_by": f"gimdiff {__version__}",
                      "components": {**{c: c for c in ("pair", "albedo_vae", "geometry_vae", "text_encoder",

@@ -51,6 +51,12 @@ def read_index(path: str | os.PathLike) -> dict:
     return index
 
 
+def bundle_settings(index: dict) -> dict:
+    """An index without what each writer sets itself (format, version, backend, creator,
+    component folders): the settings a derived bundle carries over."""
+    return {k: v for k, v in index.items() if k not in ("format", "format_version", "backend", "created_by", "components")}
+
+
 @dataclass(eq=False)
 class TorchBundle:
     """A loaded torch bundle: the modules and the index's settings."""

@@ -61,7 +61,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     import torch
 
     from exporters.onnx import export_onnx, store_initializers_fp16
-    from gimdiff_cli.models.bundle import load_bundle, save_bundle
+    from gimdiff_cli.models.bundle import bundle_settings, load_bundle, save_bundle
     from gimdiff_cli.models.text import SentenceText
 
     src = load_bundle(trained)
@@ -74,8 +74,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     try:
         for module in (src.pair, src.albedo_vae, src.geometry_vae):
             module.to(torch.float16)  # stored as float16; both forms load these exact values as float32
-        settings = {k: v for k, v in src.index.items()
-                    if k not in ("format", "format_version", "backend", "created_by", "components")}
+        settings = bundle_settings(src.index)
         settings["defaults"] = {**settings.get("defaults", {}), **(defaults or {})}
         save_bundle(tmp / "torch", pair=src.pair, albedo_vae=src.albedo_vae, geometry_vae=src.geometry_vae,
                     text_model=src.text, tokenizer_dir=None, scheduler_config=src.scheduler_config,

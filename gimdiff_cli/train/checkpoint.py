@@ -144,10 +144,9 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
     """The trained model as a bundle that `gimdiff generate --model` reads: the start bundle's
     settings with "trained": true, the default resolution the pair last trained at, and a
     "training" summary. `models` is a stages.Models; `stages_cfg` the config's stages."""
-    from gimdiff_cli.models.bundle import save_bundle
+    from gimdiff_cli.models.bundle import bundle_settings, save_bundle
 
-    keep = {k: v for k, v in models.index.items()
-            if k not in ("format", "format_version", "backend", "created_by", "components")}
+    keep = bundle_settings(models.index)
     defaults = dict(keep.get("defaults", {}))
     pair_stages = [s for s in stages_cfg if s.kind == "pair"]
     if pair_stages:
