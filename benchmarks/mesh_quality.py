@@ -61,7 +61,7 @@ def main() -> None:
             small = extract_mesh(gim, normals=False, stitch=True, max_faces=args.faces)
             t_dec = time.perf_counter() - t - t_stitch
         except Exception as e:  # a row per mesh, whatever happens
-            rows.append([name] + ["-"] * 8 + [f"error: {e}"])
+            rows.append([name] + ["-"] * 9 + [f"error: {e}"])
             continue
         b0 = open_boundary_length(*merged(plain)) - own
         b1 = open_boundary_length(*merged(stitched)) - own
@@ -73,10 +73,10 @@ def main() -> None:
         deltas.append(d1 - d0)
         dec.append(d2)
         rows.append([name, f"{b0:.3f}", f"{b1:.3f}", f"{red:.1%}", f"{d0:.4f}", f"{d1:.4f}", f"{t_stitch:.2f}",
-                     f"{small.num_faces:,}", f"{d2:.3f}", f"{t_dec:.2f}"])
+                     f"{small.num_faces:,}", f"{len(small.parts)}/{len(stitched.parts)}", f"{d2:.3f}", f"{t_dec:.2f}"])
     print(f"machine: {machine()}; GIMs at {args.resolution}; budget {args.faces} faces\n")
     print(table(["mesh", "extra open length", "stitched", "reduction", "Chamfer %", "stitched %", "stitch s",
-                 f"faces @{args.faces}", "Chamfer %", "decimate s"], rows))
+                 f"faces @{args.faces}", "parts kept", "Chamfer %", "decimate s"], rows))
     if reductions:
         print(f"\nmedian reduction {np.nanmedian(reductions):.1%}; largest Chamfer change {max(deltas):+.4f} %; "
               f"worst Chamfer at {args.faces} faces {max(dec):.3f} %")

@@ -32,6 +32,7 @@ class GenerateRequest:
     resolution: int | None = None
     sampler: str | None = None
     style: object = None  # (1, 1, D) IP-Adapter image embeddings from backend.attach_style, or None
+    min_chart_pixels: int | None = None  # None: one latent cell (the VAE factor squared); 0 keeps every chart
 
 
 @dataclass
@@ -75,17 +76,26 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     albedo, geometry = backend.decode(x)
     timings["decode"] = time.perf_counter() - t0
     azimuth = backend.settings.get("geometry", {}).get("azimuth", "cossin")
-    gims = [to_gim(albedo[k], geometry[k], azimuth, meta={"source": "gimdiff generate", "prompt": req.prompt,
+    min_pixels = factor * factor if req.min_chart_pixels is None else req.min_chart_pixels
+    gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels, meta={"source": "gimdiff generate", "prompt": req.prompt,
                                                            "negative": req.negative, "seed": req.seed, "sample": k,
                                                            "steps": steps, "guidance": scale})
             for k in range(b)]
     return GenerateResult(gims=gims, timings=timings)
 
 
-def to_gim(albedo: np.ndarray, geometry: np.ndarray, azimuth: str, meta: dict) -> GeometryImage:
+def to_gim(albedo: np.ndarray, geometry: np.ndarray, azimuth: str, meta: dict, min_chart_pixels: int = 0) -> GeometryImage:
     """Decoded images -> GIM. albedo: (H, W, 3) uint8; geometry: (H, W, C + 1) float32 model-space
-    positions and the mask channel last. Charts are the 4-connected components of the mask."""
+    positions and the mask channel last. Charts are the 4-connected components of the mask;
+    those under `min_chart_pixels` pixels are dropped: a chart smaller than one latent cell is
+    below what the latents can describe, and such specks decode as stray shards in space."""
     mask = geometry[..., -1] > MASK_THRESHOLD
+    if min_chart_pixels > 0 and mask.any():
+        from gimdiff_cli.mesh.parts import label_mask_components
+
+        labels = label_mask_components(mask)
+        sizes = np.bincount(labels[mask])
+        mask &= sizes[np.maximum(labels, 0)] >= min_chart_pixels
     xyz = from_model_space(geometry[..., :-1], azimuth)
     xyz[~mask] = 0.0
     return GeometryImage.from_mask_components(xyz.astype(np.float32), mask, albedo, meta=meta)

@@ -136,3 +136,17 @@ def test_bundle_problems_are_named(tmp_path):
     (sd / "unet" / "diffusion_pytorch_model.safetensors").rename(sd / "unet" / "diffusion_pytorch_model.bin")
     with pytest.raises(InputError, match="only pickle weights"):
         init_model(sd, tmp_path / "bundle3")
+
+
+def test_charts_smaller_than_a_latent_cell_are_dropped():
+    from gimdiff_cli.generate import to_gim
+
+    geometry = np.zeros((32, 32, 5), np.float32)
+    geometry[..., -1] = -1.0
+    geometry[2:12, 2:12, -1] = 1.0    # a 100-pixel chart
+    geometry[20:23, 20:23, -1] = 1.0  # a 9-pixel speck
+    albedo = np.zeros((32, 32, 3), np.uint8)
+    kept = to_gim(albedo, geometry, "cossin", meta={}, min_chart_pixels=16)
+    assert kept.valid_pixels == 100 and len(kept.chart_ids) == 1
+    every = to_gim(albedo, geometry, "cossin", meta={}, min_chart_pixels=0)
+    assert every.valid_pixels == 109 and len(every.chart_ids) == 2

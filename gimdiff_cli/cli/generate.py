@@ -32,6 +32,8 @@ def numbered(path: Path, k: int, n: int) -> Path:
               help="Samples in one batch, written as OUT_000.glb, OUT_001.glb, ...")
 @click.option("--resolution", type=click.IntRange(8, 4096), help="GIM size in pixels (bundle default).")
 @click.option("--sampler", type=click.Choice(["dpmpp_2m", "ddim"]), help="Sampler (bundle default).")
+@click.option("--min-chart-pixels", type=click.IntRange(0, None),
+              help="Drop generated charts smaller than this many pixels (default: one latent cell, the VAE factor squared; 0 keeps all).")
 @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda", "mps"]))
 @click.option("--dtype", default="auto", show_default=True, help="auto, float32, float16 or bfloat16.")
 @click.option("--backend", default="auto", show_default=True, type=click.Choice(["auto", "torch", "onnx"]))
@@ -43,7 +45,7 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
 @click.option("--ip-scale", default=1.0, show_default=True, type=float, help="IP-Adapter strength.")
 def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, guidance_rescale, negative,
-             num_samples, resolution, sampler, device, dtype, backend, save_gim, ip_adapter, style_image, ip_scale,
+             num_samples, resolution, sampler, min_chart_pixels, device, dtype, backend, save_gim, ip_adapter, style_image, ip_scale,
              **options) -> None:
     """Generate a textured 3D object from PROMPT."""
     from exporters import atomic_write_bytes, export_mesh
@@ -67,7 +69,8 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
     style = engine.attach_style(Path(ip_adapter), Path(style_image), ip_scale) if ip_adapter else None
     req = GenerateRequest(prompt=prompt, negative=negative, num_samples=num_samples, seed=seed, steps=steps,
                           guidance=guidance, geometry_guidance=geometry_guidance, guidance_rescale=guidance_rescale,
-                          resolution=resolution, sampler=sampler, style=style)
+                          resolution=resolution, sampler=sampler, style=style,
+                          min_chart_pixels=min_chart_pixels)
     with click.progressbar(length=steps or engine.settings.get("defaults", {}).get("steps", 25),
                            label="gimdiff: sampling", file=click.get_text_stream("stderr")) as bar:
         result = run(engine, req, progress=lambda i, n: bar.update(1))

@@ -1,11 +1,13 @@
-"""A polygon budget: quadric decimation of every part in proportion (the paper's future work).
+"""A polygon budget: quadric decimation of the whole object at once (the paper's future work).
 
 GIM meshes are dense and uniform (one vertex per pixel: ~1.2M triangles at 768 px). `decimate`
-shares a face budget among the parts in proportion to their face counts and simplifies each
-with quadric error metrics (Garland & Heckbert 1997, via pyfqmr's Fast-Quadric-Mesh-Simplification),
-keeping border edges fixed, so chart seams (and a stitched mesh's coincident seams) survive.
-Texture coordinates come from the nearest original vertex of the same part: QEM only moves
-vertices within their neighbourhood, so the texture keeps mapping.
+welds the parts where their vertices coincide (a stitched mesh's seams), simplifies the object as
+one surface with quadric edge collapse (mesh/qem.py), so the budget goes where the shape needs it
+(a flat panel keeps a handful of faces, a curved one many), and splits it back into its parts.
+Part seams and open borders are constrained: they simplify only along themselves, both sides of a
+seam alike, so stitched seams stay closed and charts keep their outlines. Vertices never leave
+their part's chart, so texture coordinates stay exact where a vertex did not move and are
+interpolated along the collapsed edge where it did: the texture keeps mapping.
 """
 
 from __future__ import annotations
@@ -15,6 +17,11 @@ from dataclasses import replace
 import numpy as np
 
 from gimdiff_cli.mesh.parts import MeshPart, MeshParts
+
+
+# The per-part first pass stops at this multiple of a part's proportional share of the budget,
+# leaving the global pass room to move faces between parts.
+PREREDUCE = 3.0
 
 
 def face_budgets(counts: np.ndarray, max_faces: int) -> np.ndarray:
@@ -33,40 +40,88 @@ def face_budgets(counts: np.ndarray, max_faces: int) -> np.ndarray:
 
 
 def decimate(mesh: MeshParts, max_faces: int) -> MeshParts:
-    """At most `max_faces` faces in all (module docstring). Parts whose share rounds to under
-    4 faces are dropped (too small to keep their shape); normals are cleared (recompute them)."""
+    """At most `max_faces` faces in all (module docstring). Parts keep their names and order; a
+    part left without faces (only when the budget is smaller than the parts' outlines allow) is
+    dropped; normals are cleared (recompute them)."""
+    from gimdiff_cli.mesh.qem import simplify
+
     if max_faces < 1:
         raise ValueError(f"max_faces {max_faces} must be at least 1")
     if mesh.num_faces <= max_faces:
         return mesh
-    budgets = face_budgets(np.array([len(p.faces) for p in mesh.parts]), max_faces)
-    parts = [_simplify(p, int(b)) for p, b in zip(mesh.parts, budgets) if b >= 4]
-    return replace(mesh, parts=[p for p in parts if len(p.faces)])
+    # The bulk of the collapses, inside each part with its border held (a compiled QEM, fast),
+    # then the whole object at once with the borders free to simplify along themselves.
+    shares = face_budgets(np.array([len(p.faces) for p in mesh.parts]), int(PREREDUCE * max_faces))
+    parts = [_prereduce(p, max(int(s), 1)) for p, s in zip(mesh.parts, shares)]
+    sizes = np.array([len(p.vertices) for p in parts])
+    offsets = np.r_[0, np.cumsum(sizes)[:-1]]
+    points = np.concatenate([p.vertices for p in parts]).astype(np.float32)
+    part_of = np.repeat(np.arange(len(parts)), sizes)
+    faces = np.concatenate([p.faces.astype(np.int64) + o for p, o in zip(parts, offsets)])
+    labels = np.repeat(np.arange(len(parts)), [len(p.faces) for p in parts])
+    # Weld coincident border vertices (stitched seams; a chart meeting itself) into one vertex.
+    # Only border vertices: parts that overlap inside (double-sided shells) must not fuse.
+    welded = _weld_borders(points, faces)
+    has_uv = all(p.uv is not None for p in parts)
+    uv = np.concatenate([p.uv for p in parts]).astype(np.float64) if has_uv else None
+    attr = None
+    if has_uv:
+        attr = np.zeros((welded.max() + 1, 2))
+        attr[welded] = uv  # one of the coincident vertices' UVs: exact for the vertices inside a part
+    welded_pos = np.zeros((welded.max() + 1, 3))
+    welded_pos[welded] = points
+    out = simplify(welded_pos.astype(np.float64), welded[faces], max_faces, labels=labels, attributes=attr)
+    # (part, welded vertex) -> the original vertex, for the UV a kept vertex has in that part.
+    nw = int(welded.max()) + 1
+    key = part_of.astype(np.int64) * nw + welded
+    order = np.argsort(key, kind="stable")
+    key_sorted = key[order]
+    result = []
+    for k, part in enumerate(parts):
+        f = out.faces[out.labels == k]
+        if not len(f):
+            continue
+        used, local = np.unique(f, return_inverse=True)
+        new_uv = None
+        if has_uv:
+            want = k * nw + used
+            j = np.clip(np.searchsorted(key_sorted, want), 0, len(key_sorted) - 1)
+            found = (key_sorted[j] == want) & ~out.moved[used]
+            new_uv = np.where(found[:, None], uv[order[j]], out.attributes[used]).astype(np.float32)
+        result.append(replace(part, vertices=out.vertices[used].astype(np.float32),
+                              faces=local.reshape(-1, 3).astype(np.int32), uv=new_uv, normals=None))
+    return replace(mesh, parts=result)
 
 
-def _simplify(part: MeshPart, target: int) -> MeshPart:
+def _prereduce(part: MeshPart, target: int) -> MeshPart:
+    """`part` simplified towards `target` faces by pyfqmr with its border vertices held in place
+    (bit for bit, so welding still finds the seams); moved vertices take the UV of the nearest
+    original vertex (they move within their neighbourhood, by at most a few pixels)."""
     import pyfqmr
     from scipy.spatial import cKDTree
 
     if len(part.faces) <= target:
-        return replace(part, normals=None)
-    v, f = part.vertices.astype(np.float64), part.faces.astype(np.int32)
-    goal, keep_border = target, True
-    for _ in range(6):  # the library's target is approximate: aim lower until it fits
-        s = pyfqmr.Simplify()
-        s.setMesh(v, f)
-        s.simplify_mesh(target_count=max(goal, 1), aggressiveness=7, preserve_border=keep_border, verbose=False)
-        nv, nf, _ = s.getMesh()
-        if len(nf) <= target:
-            break
-        if keep_border and len(nf) > 1.5 * target:
-            keep_border, goal = False, target  # a part that is mostly border cannot shrink otherwise
-        else:
-            goal = max(1, int(goal * target / len(nf) * 0.95))
-    else:
-        nf = nf[:target]
+        return part
+    s = pyfqmr.Simplify()
+    s.setMesh(part.vertices.astype(np.float64), part.faces.astype(np.int32))
+    s.simplify_mesh(target_count=target, aggressiveness=7, preserve_border=True, verbose=False)
+    nv, nf, _ = s.getMesh()
     uv = None
     if part.uv is not None:
-        _, nearest = cKDTree(v).query(nv)
+        _, nearest = cKDTree(part.vertices).query(nv.astype(np.float32))
         uv = part.uv[nearest]
     return replace(part, vertices=nv.astype(np.float32), faces=nf.astype(np.int32), uv=uv, normals=None)
+
+
+def _weld_borders(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,) new vertex ids: border vertices at bit-identical positions share one, every other
+    vertex keeps its own."""
+    from gimdiff_cli.mesh.stitch import boundary_vertices
+
+    ids = np.arange(len(points))
+    border = boundary_vertices(faces, len(points))
+    if len(border):
+        _, first, inverse = np.unique(points[border], axis=0, return_index=True, return_inverse=True)
+        ids[border] = border[first][inverse.ravel()]
+    _, compact = np.unique(ids, return_inverse=True)
+    return compact.ravel()
