@@ -32,6 +32,18 @@ def test_cube_with_six_islands_gives_six_charts_facing_out(tmp_path):
     assert q["chamfer_pct"] < 0.05 and 0.98 < q["area_ratio"] < 1.02, q
 
 
+@pytest.mark.parametrize("n, resolution", [(8, 32), (64, 32), (200, 64)])
+def test_chart_finer_than_the_pixels_keeps_its_whole_area(tmp_path, n, resolution):
+    # A flat unit square cut into n x n quads: at n = 64 and 200 most border triangles hold no
+    # pixel centre. The boundary ring must still sample the true border (it did not: 0.938 and
+    # 0.970 area), so the extracted sheet is the square again, whatever the tessellation.
+    v, f, uv = grid_sheet(n)
+    path = save(textured(v, f, uv, color=[200, 40, 40, 255]), tmp_path / f"sheet{n}.glb")
+    res = convert_mesh(path, resolution=resolution)
+    q = conversion_quality(path, res.gim, samples=5000)
+    assert abs(q["area_ratio"] - 1) < 1e-4 and q["chamfer_pct"] < 1e-4, q
+
+
 def test_mirrored_island_is_flipped(tmp_path):
     for mirrored in (False, True):
         res = convert_mesh(save(quad(uv_mirrored=mirrored), tmp_path / f"q{mirrored}.glb"), resolution=64)

@@ -285,6 +285,29 @@ def test_extend_boundary_keeps_charts_apart():
     assert np.isin(far.face[1:11, 10], [0, 1]).all()
 
 
+def test_extend_boundary_samples_the_whole_outline_not_just_the_neighbours_triangles():
+    # Chart 0 is a rectangle x in [2, 10.3] made of a body up to 9.8 and a sliver beyond it that
+    # holds no pixel centre (centres lie at 9.5 and 10.5). The ring column at x = 10.5 has only
+    # body triangles among its neighbours, but its closest point is on the sliver's far edge:
+    # a ring sampling x = 9.8 would cut 0.5 px off the chart. Chart 1, a lone sliver at
+    # x in [10.6, 10.9], is nearer still but has no covered neighbour: it must not win.
+    tri = np.concatenate([square(2.0, 2.0, 9.8, 10.0), square(9.8, 2.0, 10.3, 10.0),
+                          square(10.6, 2.0, 10.9, 10.0)])
+    chart = np.array([0, 0, 0, 0, 1, 1])
+    r = rasterize_triangles(tri, 14, 14)
+    assert np.isin(r.face[r.face >= 0], [0, 1]).all(), "the slivers hold no centre"
+    grown = extend_boundary(r, tri, chart)
+    new = check_ring(r, grown)
+    np.testing.assert_array_equal(new, ndimage.binary_dilation(r.face >= 0, np.ones((3, 3))) & (r.face < 0))
+    ii, jj = np.nonzero(new)
+    f = grown.face[ii, jj]
+    assert (chart[f] == 0).all()
+    point = np.einsum("nk,nkd->nd", grown.bary[ii, jj].astype(np.float64), tri[f])
+    centre = np.stack([jj + 0.5, ii + 0.5], 1)
+    np.testing.assert_allclose(point, np.clip(centre, [2.0, 2.0], [10.3, 10.0]), atol=1e-5)
+    assert np.isin(f[jj == 10], [2, 3]).all(), "the far column samples the sliver"
+
+
 def test_extend_boundary_zero_rings_is_identity():
     tri = square(2.0, 2.0, 9.0, 7.0)
     r = rasterize_triangles(tri, 10, 12)

@@ -226,15 +226,79 @@ def _closest_on_triangle(tri: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np
     return dist2[m, edge], weights
 
 
+def _open_edges(tri: np.ndarray, chart: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(face, m) of every edge (corner m to corner m + 1) that is not shared by exactly two
+    triangles of its chart, corners matching exactly: the chart's outline, plus any edge whose
+    corners happen to differ by rounding (a superset does no harm, it only costs time).
+
+    Edges are sorted by a hash of (chart, corners) and neighbours compared in full, so a hash
+    collision can only split a pair (adding its edges), never join two different edges."""
+    a = tri.reshape(-1, 2)
+    b = np.roll(tri, -1, axis=1).reshape(-1, 2)
+    swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
+    # (n, 5) int64: chart and the bit patterns of the ordered corners (+ 0.0 turns -0.0 into 0.0).
+    key = np.empty((len(a), 5), np.int64)
+    key[:, 0] = np.repeat(chart, 3)
+    key[:, 1:3] = (np.where(swap[:, None], b, a) + 0.0).view(np.int64)
+    key[:, 3:5] = (np.where(swap[:, None], a, b) + 0.0).view(np.int64)
+    mix = key.view(np.uint64) * np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
+                                          0x27D4EB2F165667C5, 0x94D049BB133111EB], np.uint64)
+    h = mix[:, 0] ^ mix[:, 1] ^ (mix[:, 2] >> np.uint64(7)) ^ (mix[:, 3] << np.uint64(5)) ^ (mix[:, 4] >> np.uint64(13))
+    order = np.argsort(h)
+    key = key[order]
+    same = (key[1:] == key[:-1]).all(axis=1)
+    group = np.cumsum(np.r_[True, ~same]) - 1
+    edge = order[np.bincount(group)[group] != 2]
+    return edge // 3, edge % 3
+
+
+def _edge_band(p: np.ndarray, q: np.ndarray, reach: float, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """(edge index, flat pixel index) pairs covering every pixel of the h x w grid whose centre
+    lies within `reach` of the segment p-q (p, q: (E, 2) pixel coordinates), and a few more.
+
+    Walks the segment along its major axis: each pixel line across it gets the run of pixels
+    within `reach` of the segment's part that lies within `reach` of the line's centre, so the
+    work is about (length + 2 reach)(6 reach + 1) pixels per edge, whatever its direction."""
+    major_y = np.abs(q[:, 1] - p[:, 1]) > np.abs(q[:, 0] - p[:, 0])
+    pu, qu = np.where(major_y, p[:, 1], p[:, 0]), np.where(major_y, q[:, 1], q[:, 0])
+    pv, qv = np.where(major_y, p[:, 0], p[:, 1]), np.where(major_y, q[:, 0], q[:, 1])
+    u_lo, u_hi = np.minimum(pu, qu), np.maximum(pu, qu)
+    n_u, n_v = np.where(major_y, h, w), np.where(major_y, w, h)  # pixel lines along u, across v
+    k0 = np.maximum(np.ceil(u_lo - reach - 0.5), 0).astype(np.int64)
+    k1 = np.minimum(np.floor(u_hi + reach - 0.5), n_u - 1).astype(np.int64)
+    count = np.maximum(k1 - k0 + 1, 0)
+    e = np.repeat(np.arange(len(p)), count)
+    k = k0[e] + _ramp(count)
+    du = qu - pu
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.where(du != 0, (qv - pv) / du, 0.0)[e]
+    uc = k + 0.5
+    ua = np.clip(uc - reach, u_lo[e], u_hi[e])
+    ub = np.clip(uc + reach, u_lo[e], u_hi[e])
+    va, vb = pv[e] + slope * (ua - pu[e]), pv[e] + slope * (ub - pu[e])
+    l0 = np.maximum(np.ceil(np.minimum(va, vb) - reach - 0.5), 0).astype(np.int64)
+    l1 = np.minimum(np.floor(np.maximum(va, vb) + reach - 0.5), n_v[e] - 1).astype(np.int64)
+    span = np.maximum(l1 - l0 + 1, 0)
+    row = np.repeat(np.arange(len(e)), span)
+    line = l0[row] + _ramp(span)
+    e, k, my = e[row], k[row], major_y[e[row]]
+    return e, np.where(my, k * w + line, line * w + k)
+
+
 def extend_boundary(
     raster: Raster, tri_px: np.ndarray, chart_of_face: np.ndarray, rings: int = 1
 ) -> Raster:
     """Grow every chart by `rings` 8-connected pixel rings that sample the chart's boundary.
 
-    An uncovered pixel with covered 8-neighbours takes, among those neighbours' triangles, the one
-    whose closest point to its centre is nearest (competing charts: nearest wins, ties within
-    1e-9 px^2 go to the lowest chart id, then the lowest face id), with the barycentrics of that
-    closest point (clamped: >= 0, sum 1) and coverage 1. Each ring grows from the previous one.
+    An uncovered pixel with covered 8-neighbours joins the chart, among those neighbours' charts,
+    whose closest point to its centre is nearest, and takes that closest point (ties within
+    1e-9 px^2 go to the lowest chart id, then the lowest face id): the barycentrics of the point
+    on its triangle (clamped: >= 0, sum 1, one of them 0) and coverage 1. The closest point is
+    over the chart's whole outline, not only the neighbours' own triangles: where a chart's
+    border is made of triangles too thin to hold a pixel centre (slivers, a fine mesh at a
+    coarse resolution), those triangles' closest points lie inside the chart, and a ring made of
+    them would cut its border short. Each ring grows from the previous one; ring n lies within
+    n sqrt(2) px of its chart, so the outline is searched that far out.
     tri_px: (F, 3, 2) corners as given to rasterize_triangles; chart_of_face: (F,) int.
     """
     tri = _check_triangles(tri_px)
@@ -253,8 +317,16 @@ def extend_boundary(
                          f"want (H, W), (H, W, 3), (H, W)")
     if face.size and face.max() >= len(tri):
         raise ValueError(f"raster.face holds triangle {int(face.max())}, but tri_px has {len(tri)}")
+    if not int(rings) or not len(tri):
+        return Raster(face, bary, cov)
 
-    for _ in range(int(rings)):
+    chart64 = chart.astype(np.int64)
+    c_lo = int(chart64.min())
+    c_span = int(chart64.max()) - c_lo + 1
+    edge_face, edge_m = _open_edges(tri, chart64)
+    edge_p, edge_q = tri[edge_face, edge_m], tri[edge_face, (edge_m + 1) % 3]
+    ring_of_pixel = np.full(h * w, -1, np.int64)
+    for ring in range(1, int(rings) + 1):
         padded = np.pad(face, 1, constant_values=-1)
         covered = padded >= 0
         grown = np.zeros((h, w), bool)
@@ -263,24 +335,49 @@ def extend_boundary(
         ii, jj = np.nonzero(grown & (face < 0))
         if not len(ii):
             break
-        # (N, 8) the neighbours' triangles, -1 where a neighbour is uncovered.
+        centre = np.stack([jj + 0.5, ii + 0.5], axis=1)
+        # Candidates 1: the neighbours' own triangles, (N, 8) -1 where a neighbour is uncovered.
         cand = np.stack([padded[ii + 1 + di, jj + 1 + dj] for di, dj in _NEIGHBOURS], axis=1)
         pix, slot = np.nonzero(cand >= 0)
-        f = cand[pix, slot]
-        centre = np.stack([jj + 0.5, ii + 0.5], axis=1)
-        d2, wts = _closest_on_triangle(tri[f], centre[pix])
-        dist = np.full(cand.shape, np.inf)
-        dist[pix, slot] = d2
-        # Lexicographic choice (distance with a tolerance, chart id, face id) per pixel.
-        near = dist <= dist.min(axis=1, keepdims=True) + _TIE_PX2
-        big = np.int64(np.iinfo(np.int64).max)  # a typed scalar: a Python int would be cast down
-        ch = np.where(near, chart[np.maximum(cand, 0)].astype(np.int64), big)
-        near &= ch == ch.min(axis=1, keepdims=True)
-        choice = np.argmin(np.where(near, cand.astype(np.int64), big), axis=1)
-        all_w = np.zeros(cand.shape + (3,))
-        all_w[pix, slot] = wts
-        n = np.arange(len(ii))
-        face[ii, jj] = cand[n, choice]
-        bary[ii, jj] = all_w[n, choice]
-        cov[ii, jj] = 1
+        f1 = cand[pix, slot].astype(np.int64)
+        d1, w1 = _closest_on_triangle(tri[f1], centre[pix])
+        # Candidates 2: the outline edges of the neighbours' charts within reach.
+        allowed = np.unique(pix * c_span + (chart64[f1] - c_lo))
+        flat = ii * w + jj
+        ring_of_pixel[flat] = np.arange(len(ii))
+        e, band = _edge_band(edge_p, edge_q, ring * np.sqrt(2.0) + 1e-6, h, w)
+        n2 = ring_of_pixel[band]
+        keep = n2 >= 0
+        e, n2 = e[keep], n2[keep]
+        key = n2 * c_span + (chart64[edge_face[e]] - c_lo)
+        at = np.minimum(np.searchsorted(allowed, key), len(allowed) - 1)
+        keep = allowed[at] == key
+        e, n2 = e[keep], n2[keep]
+        ring_of_pixel[flat] = -1
+        a, d = edge_p[e], edge_q[e] - edge_p[e]
+        dd = np.einsum("nk,nk->n", d, d)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(dd > 0, np.einsum("nk,nk->n", centre[n2] - a, d) / dd, 0.0)
+        s = np.clip(s, 0.0, 1.0)
+        gap = centre[n2] - (a + s[:, None] * d)
+        d2 = np.einsum("nk,nk->n", gap, gap)
+        w2 = np.zeros((len(e), 3))
+        m = edge_m[e]
+        w2[np.arange(len(e)), m] = 1.0 - s
+        w2[np.arange(len(e)), (m + 1) % 3] = s
+        # All candidates of every pixel; lexicographic choice (distance with a tolerance, chart
+        # id, face id).
+        owner = np.concatenate([pix, n2])
+        fc = np.concatenate([f1, edge_face[e]])
+        dist = np.concatenate([d1, d2])
+        wts = np.concatenate([w1, w2])
+        best = np.full(len(ii), np.inf)
+        np.minimum.at(best, owner, dist)
+        near = np.flatnonzero(dist <= best[owner] + _TIE_PX2)
+        order = near[np.lexsort((fc[near], chart64[fc[near]], owner[near]))]
+        first = order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+        n = owner[first]
+        face[ii[n], jj[n]] = fc[first]
+        bary[ii[n], jj[n]] = wts[first]
+        cov[ii[n], jj[n]] = 1
     return Raster(face, bary, cov)
