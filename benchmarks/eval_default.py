@@ -228,6 +228,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int)
     ap.add_argument("--guidance", type=float)
+    ap.add_argument("--geometry-guidance", type=float, help="as generate's option (default: --guidance)")
+    ap.add_argument("--min-chart-pixels", type=int, help="as generate's option (default: one latent cell)")
     ap.add_argument("--captions", type=Path, help="training captions.jsonl: prompts found there are reported")
     ap.add_argument("--grid", type=Path, help="PNG: two samples' figure rows per category")
     ap.add_argument("--json", type=Path)
@@ -255,8 +257,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for n, (prompt, category, colour) in enumerate(PROMPTS[:args.prompts]):
             for seed in range(args.seeds):
-                gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps,
-                                                        guidance=args.guidance)).gims[0]
+                gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
+                                                        geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
                 mesh = extract_mesh(gim)
                 row = {"prompt": prompt, "category": category, "colour": colour, "seed": seed,
                        "parts": len(mesh.parts), "faces": mesh.num_faces}

@@ -32,7 +32,7 @@ class GenerateRequest:
     resolution: int | None = None
     sampler: str | None = None
     style: object = None  # (1, 1, D) IP-Adapter image embeddings from backend.attach_style, or None
-    min_chart_pixels: int | None = None  # None: one latent cell (the VAE factor squared); 0 keeps every chart
+    min_chart_pixels: int | None = None  # drop charts under this many pixels; None: the bundle's default, else 0 (keep all)
 
 
 @dataclass
@@ -76,7 +76,7 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     albedo, geometry = backend.decode(x)
     timings["decode"] = time.perf_counter() - t0
     azimuth = backend.settings.get("geometry", {}).get("azimuth", "cossin")
-    min_pixels = factor * factor if req.min_chart_pixels is None else req.min_chart_pixels
+    min_pixels = req.min_chart_pixels if req.min_chart_pixels is not None else int(defaults.get("min_chart_pixels", 0))
     gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels, meta={"source": "gimdiff generate", "prompt": req.prompt,
                                                            "negative": req.negative, "seed": req.seed, "sample": k,
                                                            "steps": steps, "guidance": scale})
@@ -87,8 +87,9 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
 def to_gim(albedo: np.ndarray, geometry: np.ndarray, azimuth: str, meta: dict, min_chart_pixels: int = 0) -> GeometryImage:
     """Decoded images -> GIM. albedo: (H, W, 3) uint8; geometry: (H, W, C + 1) float32 model-space
     positions and the mask channel last. Charts are the 4-connected components of the mask;
-    those under `min_chart_pixels` pixels are dropped: a chart smaller than one latent cell is
-    below what the latents can describe, and such specks decode as stray shards in space."""
+    those under `min_chart_pixels` pixels are dropped (specks of mask that decode as stray shards
+    in space; a chart smaller than one latent cell, the VAE factor squared, is below what the
+    latents can describe)."""
     mask = geometry[..., -1] > MASK_THRESHOLD
     if min_chart_pixels > 0 and mask.any():
         from gimdiff_cli.mesh.parts import label_mask_components

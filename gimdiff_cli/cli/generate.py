@@ -33,7 +33,7 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--resolution", type=click.IntRange(8, 4096), help="GIM size in pixels (bundle default).")
 @click.option("--sampler", type=click.Choice(["dpmpp_2m", "ddim"]), help="Sampler (bundle default).")
 @click.option("--min-chart-pixels", type=click.IntRange(0, None),
-              help="Drop generated charts smaller than this many pixels (default: one latent cell, the VAE factor squared; 0 keeps all).")
+              help="Drop generated charts smaller than this many pixels, stray specks (default: the model's, else 0: keep all).")
 @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda", "mps"]))
 @click.option("--dtype", default="auto", show_default=True, help="auto, float32, float16 or bfloat16.")
 @click.option("--backend", default="auto", show_default=True, type=click.Choice(["auto", "torch", "onnx"]))
