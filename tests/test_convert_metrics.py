@@ -173,6 +173,24 @@ def test_point_to_surface_distance_slivers():
     np.testing.assert_allclose(point_to_surface_distance(p, v, f), brute_distance(p, v, f), rtol=0, atol=1e-12)
 
 
+def test_many_zero_area_triangles_stay_whole_and_exact():
+    # Thousands of collinear (zero-area) triangles among slivers: they have no height to slice
+    # along; they used to be "thin" for ever, so the slicing budget loop ran until overflow.
+    import warnings
+
+    m = trimesh.creation.cylinder(radius=1, height=3, sections=256)
+    n = 3000
+    line = np.stack([np.linspace(-1, 1, 3 * n), np.full(3 * n, 2.0), np.zeros(3 * n)], 1)
+    v = np.concatenate([m.vertices, line])
+    f = np.concatenate([m.faces, len(m.vertices) + np.arange(3 * n).reshape(n, 3)])
+    rng = np.random.default_rng(7)
+    p = rng.normal(0, 1.5, (200, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = point_to_surface_distance(p, v, f)
+    np.testing.assert_allclose(got, brute_distance(p, v, f), rtol=0, atol=1e-12)
+
+
 def test_identical_meshes_read_exactly_zero():
     for v, f in (wobbly_sphere(3), cad_like()):
         out = surface_distance(v, f, v, f, samples=20_000)

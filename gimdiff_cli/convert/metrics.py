@@ -177,7 +177,8 @@ def _slice_slivers(corners: np.ndarray, budget: int) -> np.ndarray:
     twice_area = np.sqrt(_dot(normal, normal))
     aspect = _SLICE_ASPECT
     while True:
-        thin = np.flatnonzero(edge2.max(axis=0) > 2 * aspect * twice_area)
+        # Zero-area triangles stay whole: no height to slice along (every cut would be one too).
+        thin = np.flatnonzero((edge2.max(axis=0) > 2 * aspect * twice_area) & (twice_area > 0))
         if thin.size == 0:
             return corners
         # Halve each at the foot of its height onto its longest edge: a flat, obtuse triangle
