@@ -46,6 +46,7 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     defaults = backend.settings.get("defaults", {})
     steps = req.steps or defaults.get("steps", 25)
     scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
+    geometry_scale = req.geometry_guidance if req.geometry_guidance is not None else defaults.get("geometry_guidance")
     rescale = req.guidance_rescale if req.guidance_rescale is not None else defaults.get("guidance_rescale", 0.7)
     resolution = req.resolution or defaults.get("resolution", 768)
     sampler = SAMPLERS[req.sampler or defaults.get("sampler", "dpmpp_2m")]
@@ -66,7 +67,7 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     timesteps = schedule.sampling_timesteps(steps)
     channels = backend.albedo_channels + backend.geometry_channels
     x = backend.initial_noise((b, channels, resolution // factor, resolution // factor), req.seed)
-    model = guided(backend.pair, uncond_cond=context, scale=scale, geometry_scale=req.geometry_guidance,
+    model = guided(backend.pair, uncond_cond=context, scale=scale, geometry_scale=geometry_scale,
                    rescale=rescale, split=backend.albedo_channels)
     callback = (lambda i, t, x_, x0: progress(i + 1, len(timesteps))) if progress else None
     x = sampler(model, x, schedule, timesteps, callback=callback)
@@ -79,7 +80,8 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     min_pixels = req.min_chart_pixels if req.min_chart_pixels is not None else int(defaults.get("min_chart_pixels", 0))
     gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels, meta={"source": "gimdiff generate", "prompt": req.prompt,
                                                            "negative": req.negative, "seed": req.seed, "sample": k,
-                                                           "steps": steps, "guidance": scale})
+                                                           "steps": steps, "guidance": scale,
+                                                           "geometry_guidance": scale if geometry_scale is None else geometry_scale})
             for k in range(b)]
     return GenerateResult(gims=gims, timings=timings)
 

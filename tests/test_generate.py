@@ -62,6 +62,22 @@ def test_generation_is_reproducible_and_seed_dependent(bundle):
     assert a.resolution == (16, 16) and a.meta["prompt"] == "a red mushroom"
 
 
+def test_bundle_defaults_set_the_geometry_guidance(bundle):
+    # (A fresh pair's geometry stream does not hear the text yet: zero exchange layers, no
+    # cross-attention, so the scale's effect shows only in a trained model; here the plumbing.)
+    backend = open_backend(bundle["path"])
+    req = dict(prompt="a red mushroom", steps=2, resolution=16, seed=3, guidance=4.0)
+    explicit = generate(backend, GenerateRequest(geometry_guidance=1.5, **req)).gims[0]
+    same = generate(backend, GenerateRequest(**req)).gims[0]
+    assert same.meta["geometry_guidance"] == 4.0 and explicit.meta["geometry_guidance"] == 1.5
+    backend.settings.setdefault("defaults", {})["geometry_guidance"] = 1.5
+    try:
+        default = generate(backend, GenerateRequest(**req)).gims[0]
+    finally:
+        del backend.settings["defaults"]["geometry_guidance"]
+    assert default.meta["geometry_guidance"] == 1.5 and np.array_equal(default.xyz, explicit.xyz)
+
+
 def _force_mask(bundle_path, sign: float):
     """Make the geometry decoder's mask channel constant: +1 everywhere or -1 everywhere."""
     from safetensors.torch import load_file, save_file

@@ -108,8 +108,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=ASSETS)
     ap.add_argument("--steps", type=int, help="default sampler steps of the shipped model")
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
+    ap.add_argument("--geometry-guidance", type=float, help="default guidance scale of its geometry stream")
     args = ap.parse_args(argv)
-    defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance)) if v is not None}
+    defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),
+                                  ("geometry_guidance", args.geometry_guidance)) if v is not None}
     out = ship(args.trained, args.out, defaults=defaults)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")
