@@ -57,6 +57,8 @@ def _draw(fid, screen, depth, lo, size, count, width, face, bary, best) -> None:
         l0, l1 = w0 / area, w1 / area
         l2 = 1.0 - l0 - l1
     inside = ok & (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
+    if not inside.any():  # only slivers, needles or sub-pixel faces in this chunk
+        return
     f, l0, l1, l2 = f[inside], l0[inside], l1[inside], l2[inside]
     pix = py[inside] * width + px[inside]
     z = l0 * depth[f, 0] + l1 * depth[f, 1] + l2 * depth[f, 2]
