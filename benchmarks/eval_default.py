@@ -226,6 +226,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, help="bundle (default: the embedded ONNX form)")
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--steps", type=int)
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float, help="as generate's option (default: --guidance)")
@@ -256,7 +257,7 @@ def main() -> None:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         for n, (prompt, category, colour) in enumerate(PROMPTS[:args.prompts]):
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
                                                         geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
                 mesh = extract_mesh(gim)

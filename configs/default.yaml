@@ -23,6 +23,7 @@ stages:
   # The method: frozen base, geometry branch + exchange layers, loss on both latents.
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 2000, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 2000, lr: 2.0e-4, warmup: 50, lr_schedule: cosine}
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 2500, lr: 3.0e-4, warmup: 50, lr_schedule: cosine}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}
