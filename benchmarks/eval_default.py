@@ -72,6 +72,21 @@ PROMPTS = [
     ("an orange bottle", "bottle", "orange"), ("a green bottle of wine", "bottle", "green"),
     ("a blue water bottle", "bottle", "blue"), ("a brown bottle of beer", "bottle", "brown"),
 ]
+# A second set, for choosing sampling settings without tuning them on the reported prompts.
+VALIDATION_PROMPTS = [
+    ("an armchair painted green", "chair", "green"), ("a white wooden seat with four legs", "chair", "white"),
+    ("a dining table in brown wood", "table", "brown"), ("a green garden table", "table", "green"),
+    ("a white mushroom growing in the woods", "mushroom", "white"), ("a brown toadstool with a wide cap", "mushroom", "brown"),
+    ("a yellow cup to drink coffee from", "mug", "yellow"), ("a pink mug for breakfast", "mug", "pink"),
+    ("a blue lamp standing on a desk", "lamp", "blue"), ("a yellow lamp that lights the room", "lamp", "yellow"),
+    ("a tall brown tree", "tree", "brown"), ("an orange tree in the fall", "tree", "orange"),
+    ("a snowman with a red scarf", "snowman", "white"), ("a jolly white snowman", "snowman", "white"),
+    ("a green rocket ship", "rocket", "green"), ("an orange rocket on the launch pad", "rocket", "orange"),
+    ("a white car on the road", "car", "white"), ("an orange little car", "car", "orange"),
+    ("a green cottage", "house", "green"), ("a brown hut made of timber", "house", "brown"),
+    ("a green barrel in the cellar", "barrel", "green"), ("a white barrel for rain water", "barrel", "white"),
+    ("a red glass bottle", "bottle", "red"), ("a white milk bottle", "bottle", "white"),
+]
 REFS_PER_CATEGORY = 6
 REF_SEED = 1          # not the training set's seed 0
 POINTS = 2048
@@ -235,7 +250,9 @@ def main() -> None:
     ap.add_argument("--grid", type=Path, help="PNG: two samples' figure rows per category")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-speed", action="store_true")
-    ap.add_argument("--prompts", type=int, default=len(PROMPTS), help="only the first N prompts (a quick check)")
+    ap.add_argument("--prompts", type=int, help="only the first N prompts (a quick check)")
+    ap.add_argument("--validation", action="store_true",
+                    help="the validation prompts instead (for choosing settings; report the main set)")
     args = ap.parse_args()
 
     from exporters.glb import glb_bytes
@@ -246,17 +263,18 @@ def main() -> None:
     from gimdiff_cli.runtime import open_backend
 
     model = args.model or default_model("onnx")
+    prompts = VALIDATION_PROMPTS if args.validation else PROMPTS
     if args.captions:
         seen = {c.lower() for line in args.captions.read_text().splitlines() if line.strip()
                 for c in json.loads(line)["captions"]}
-        clash = [p for p, _, _ in PROMPTS if p.lower() in seen]
+        clash = [p for p, _, _ in prompts if p.lower() in seen]
         print(f"prompts also in the training captions: {clash or 'none'}")
     refs = references()
     backend = open_backend(model)
     samples, grid = [], collections.defaultdict(list)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        for n, (prompt, category, colour) in enumerate(PROMPTS[:args.prompts]):
+        for n, (prompt, category, colour) in enumerate(prompts[:args.prompts]):
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
                                                         geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
@@ -296,7 +314,7 @@ def main() -> None:
                 [[c, f"{share('category_ok', rs):.0%}", f"{share('colour_ok', rs):.0%}", f"{share('valid', rs):.0%}",
                   statistics.median(r["parts"] for r in rs), statistics.median(ref_parts[c])]
                  for c, rs in by_cat.items()]))
-    held = [r for r in samples if PROMPTS.index((r["prompt"], r["category"], r["colour"])) % 4 == 0]
+    held = [] if args.validation else [r for r in samples if PROMPTS.index((r["prompt"], r["category"], r["colour"])) % 4 == 0]
     mugs = [r for r in samples if r["category"] == "mug"]
     summary = {"samples": len(samples), "category": share("category_ok", samples), "colour": share("colour_ok", samples),
                "valid": share("valid", samples), "held_out_category": share("category_ok", held),
@@ -304,7 +322,8 @@ def main() -> None:
     print("\n" + table(["measure", "value", "target"], [
         ["category right", f"{summary['category']:.1%}", ">= 80 %"], ["colour right", f"{summary['colour']:.1%}", ">= 80 %"],
         ["valid, non-empty GLB", f"{summary['valid']:.1%}", ">= 98 %"],
-        ["held-out pairs: category / colour", f"{summary['held_out_category']:.0%} / {summary['held_out_colour']:.0%}", ""],
+        ["held-out pairs: category / colour",
+         f"{summary['held_out_category']:.0%} / {summary['held_out_colour']:.0%}" if held else "n/a", ""],
         ["mugs with the handle a part of its own", f"{summary['mug_handle_apart']:.0%}", ""]]))
     if not args.no_speed:
         model_args = ["--model", str(args.model)] if args.model else []
