@@ -9,10 +9,10 @@ the cheapest share of the edges, so the order stays close to the greedy one.
 Borders are kept the way a texture needs: an edge is *constrained* when one face uses it (an open
 border) or when its two faces carry different labels (the seam between two parts). Constrained
 vertices only move along constrained edges, onto one of their constrained neighbours, so borders
-are simplified along themselves, both sides of a seam alike, and never drift; vertices where
-three or more constrained edges meet (a seam junction, a corner shared by three parts) never
-move. Constraint quadrics (a plane through each constrained edge, perpendicular to its face)
-make straying from a border cost as much as straying from the surface.
+are simplified along themselves, both sides of a seam alike, and never drift; only the tip of
+a constrained line that stops inside the surface is locked. Constraint quadrics (a plane through
+each constrained edge, perpendicular to its face) make straying from a border cost as much as
+straying from the surface, so a corner where three parts meet moves only where that is cheap.
 """
 
 from __future__ import annotations
@@ -311,8 +311,8 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, target_faces: int, labels:
     vertices: (V, 3); faces: (F, 3) ids; labels: (F,) ints (faces with different labels meet at a
     seam that is kept like a border), default all 0; attributes: (V, K) floats interpolated along
     free collapses (texture coordinates). If every allowed collapse is used up first, locked
-    vertices are released, and as a last resort the smallest-area labels are dropped whole, so
-    the face count always ends within the budget.
+    vertices are released and faces may turn further (RELAXED_NORMAL_COS), and as a last resort
+    the smallest-area labels are dropped whole, so the face count always ends within the budget.
     """
     v = np.asarray(vertices, np.float64).copy()
     f = np.asarray(faces, np.int64)
