@@ -62,17 +62,17 @@ def decimate(mesh: MeshParts, max_faces: int) -> MeshParts:
     # Weld coincident border vertices (stitched seams; a chart meeting itself) into one vertex.
     # Only border vertices: parts that overlap inside (double-sided shells) must not fuse.
     welded = _weld_borders(points, faces)
+    nw = int(welded.max()) + 1
     has_uv = all(p.uv is not None for p in parts)
     uv = np.concatenate([p.uv for p in parts]).astype(np.float64) if has_uv else None
     attr = None
     if has_uv:
-        attr = np.zeros((welded.max() + 1, 2))
+        attr = np.zeros((nw, 2))
         attr[welded] = uv  # one of the coincident vertices' UVs: exact for the vertices inside a part
-    welded_pos = np.zeros((welded.max() + 1, 3))
+    welded_pos = np.zeros((nw, 3))
     welded_pos[welded] = points
-    out = simplify(welded_pos.astype(np.float64), welded[faces], max_faces, labels=labels, attributes=attr)
+    out = simplify(welded_pos, welded[faces], max_faces, labels=labels, attributes=attr)
     # (part, welded vertex) -> the original vertex, for the UV a kept vertex has in that part.
-    nw = int(welded.max()) + 1
     key = part_of.astype(np.int64) * nw + welded
     order = np.argsort(key, kind="stable")
     key_sorted = key[order]

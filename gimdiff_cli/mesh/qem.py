@@ -304,8 +304,7 @@ def _valid(vertices, faces, topo: _Topology, survivor, removed, pos, min_cos: fl
 
 
 def simplify(vertices: np.ndarray, faces: np.ndarray, target_faces: int, labels: np.ndarray | None = None,
-             attributes: np.ndarray | None = None, border_weight: float = BORDER_WEIGHT,
-             progress=None) -> Simplified:
+             attributes: np.ndarray | None = None, border_weight: float = BORDER_WEIGHT) -> Simplified:
     """Collapse edges until at most `target_faces` faces remain (module docstring).
 
     vertices: (V, 3); faces: (F, 3) ids; labels: (F,) ints (faces with different labels meet at a
@@ -366,8 +365,6 @@ def simplify(vertices: np.ndarray, faces: np.ndarray, target_faces: int, labels:
         f = remap[f]
         keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
         f, lab = f[keep], lab[keep]
-        if progress is not None:
-            progress(len(f))
     return Simplified(vertices=v, faces=f, labels=lab, moved=moved, attributes=attr)
 
 
