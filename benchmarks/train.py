@@ -1,12 +1,18 @@
 """Training throughput: samples/s per stage on the CPU (configs/tiny.yaml) and the SD-size pair on CUDA.
 
     python benchmarks/train.py [--steps 40] [--gpu-resolution 256] [--gpu-batch 6] [--gpu-config sd21|small]
+                               [--default-data runs/default/gims --default-steps 240]
 
 1. CPU, one thread: every stage of configs/tiny.yaml through the real loop (`train`: data loading,
    frozen encoders, forward, backward, AdamW, EMA) on the sample data the repository makes, logged
    in blocks of steps/4; the first block (warm-up) is left out and the best of the others is
    reported (the least disturbed by the rest of the machine, as in _common.best_of).
-2. With CUDA: one pair-stage step as `train` runs it (stages.prepare + PairObjective + AdamW,
+2. With --default-data (a `python -m gimdiff_cli.train.default_data` folder's gims): each stage kind
+   of configs/default.yaml at its batch and resolution, as the default model trains (two threads,
+   the embedded model as the start bundle), with the exact caches (data.cache_mb, train/cache.py)
+   and without; the rate is taken over the steps after the first epoch (when the caches are full
+   but for captions not yet drawn).
+3. With CUDA: one pair-stage step as `train` runs it (stages.prepare + PairObjective + AdamW,
    bf16 autocast): the SD 2.1 UNet config (random weights, no download) as base and geometry
    clone, SD VAE encoders for albedo and geometry, an SD 2.x-shaped CLIP text encoder; batch 6 per
    GPU (the paper's 48 over 8) at 256 px. Prints samples/s and peak memory, and the estimate of the
@@ -59,6 +65,42 @@ def cpu_stages(steps: int) -> list[list]:
         mine = [r for r in rows if r["stage"] == i][1:]  # the first block warms up
         sps = max(r["samples_per_s"] for r in mine)
         out.append([stage.kind, stage.resolution, stage.batch_size, f"{sps:.1f}", f"{1000 * stage.batch_size / sps:.0f}"])
+    return out
+
+
+def default_stages(gims: Path, steps: int) -> list[list]:
+    """configs/default.yaml's stage kinds, `steps` each, cached and not: samples/s after one epoch."""
+    from gimdiff_cli.models.default import default_model
+    from gimdiff_cli.train.config import load_config
+    from gimdiff_cli.train.data import read_items
+    from gimdiff_cli.train.loop import train
+
+    torch.set_num_threads(2)
+    default = REPO / "configs" / "default.yaml"
+    common = [f"data.path={gims}", f"base.path={default_model('torch')}", "validation=null",
+              f"checkpoint_every={10 * steps}"]
+    cfg = load_config(default, common)
+    objects = len(read_items(gims))
+    kinds = {}
+    for stage in cfg.stages:
+        kinds.setdefault(stage.kind, stage)
+    out = []
+    for kind, stage in kinds.items():
+        epoch = -(-objects // stage.batch_size)  # steps of the first epoch
+        block = max(1, (steps - epoch) // 4)
+        rates = []
+        for cache_mb in (cfg.data.cache_mb, 0):
+            with tempfile.TemporaryDirectory() as tmp:
+                one = load_config(default, [*common, f"log_every={block}", f"data.cache_mb={cache_mb}",
+                                            f"stages=[{{kind: {kind}, resolution: {stage.resolution}, batch_size: "
+                                            f"{stage.batch_size}, steps: {epoch + 4 * block}, lr: {stage.lr}, "
+                                            f"warmup: {stage.warmup}}}]"])
+                train(one, Path(tmp) / "run")
+                rows = [json.loads(line) for line in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
+            after = [r for r in rows if r["step"] - block >= epoch]
+            rates.append(len(after) / sum(1 / r["samples_per_s"] for r in after))  # samples over seconds
+        out.append([kind, stage.resolution, stage.batch_size, f"{rates[1]:.1f}", f"{rates[0]:.1f}",
+                    f"{rates[0] / rates[1]:.2f}x"])
     return out
 
 
@@ -136,11 +178,17 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "none",
                     help="device of the pair benchmark (none: skip it)")
     ap.add_argument("--skip-cpu", action="store_true")
+    ap.add_argument("--default-data", type=Path, help="configs/default.yaml's data (runs/default/gims)")
+    ap.add_argument("--default-steps", type=int, default=240, help="steps per stage kind, the first epoch included")
     args = ap.parse_args()
     print(f"machine: {machine()}; torch {torch.__version__}\n")
     if not args.skip_cpu:
         print("CPU, one thread, configs/tiny.yaml stages (sample data, 64 px GIMs pooled to 32 px):\n")
         print(table(["stage", "px", "batch", "samples/s", "ms/step"], cpu_stages(args.steps)))
+    if args.default_data:
+        print("\nCPU, two threads, configs/default.yaml's stage kinds, samples/s after the first epoch:\n")
+        print(table(["stage", "px", "batch", "no caches", "caches (data.cache_mb)", "speed-up"],
+                    default_stages(args.default_data, args.default_steps)))
     if args.device == "none":
         print("\nno CUDA device: the SD-size pair benchmark was not run")
         return

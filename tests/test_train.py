@@ -197,6 +197,104 @@ def test_data_problems_are_named(tmp_path, sample):
         train(cfg, tmp_path / "run")
 
 
+# -- caches ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def models(sample):
+    from gimdiff_cli.train import stages
+
+    return stages.open_models(sample["bundle"], torch.device("cpu"))
+
+
+def test_cached_encodings_are_exactly_fresh_single_encodings(sample, models):
+    from gimdiff_cli.train.cache import FrozenEncodings
+    from gimdiff_cli.train.data import read_items
+
+    vaes = {"albedo_vae": models.albedo_vae, "geometry_vae": models.geometry_vae}
+    enc = FrozenEncodings(models.text, vaes, cache_contexts=True, cache_posteriors=tuple(vaes))
+    captions = ["a red mug", "", "a red mug", "a tall green tree"]
+    first = enc.context(captions)
+    for k, c in enumerate(captions):
+        assert torch.equal(first[k], models.text.encode([c])[0])
+    assert torch.equal(enc.context(captions), first)
+    assert torch.allclose(first, models.text.encode(captions), atol=1e-5)  # a batched encode agrees
+
+    items = read_items(sample["gims"])
+    keys = [(0, 0), (1, 3), (0, 1)]
+    x = torch.from_numpy(np.stack([sample_arrays(items[i].path, 16, r, models.azimuth)[0] for i, r in keys]))
+    mean, std = enc.posterior("geometry_vae", x, keys)
+    with torch.no_grad():
+        for k in range(len(keys)):
+            p = models.geometry_vae.encode(x[k:k + 1]).latent_dist
+            assert torch.equal(mean[k], p.mean[0]) and torch.equal(std[k], p.std[0])
+        batched = models.geometry_vae.encode(x).latent_dist
+    assert torch.allclose(mean, batched.mean, atol=1e-5) and torch.allclose(std, batched.std, atol=1e-5)
+    again = enc.posterior("geometry_vae", torch.zeros_like(x), keys)  # read back by key, not recomputed
+    assert torch.equal(again[0], mean) and torch.equal(again[1], std)
+    assert enc.nbytes == sum(t.numel() * 4 for t in (*first[[0, 1, 3]], *mean, *std))
+    uncached = FrozenEncodings(models.text, vaes)
+    assert torch.allclose(uncached.posterior("geometry_vae", x, keys)[0], mean, atol=1e-5) and uncached.nbytes == 0
+
+
+def test_cache_plan_takes_only_what_fits_whole_and_is_read_again(models):
+    from gimdiff_cli.train.cache import plan
+    from gimdiff_cli.train.stages import latent_shape
+
+    vaes = {"albedo_vae": models.albedo_vae, "geometry_vae": models.geometry_vae}
+    many = {f"caption {k}" for k in range(1000)}
+    context_bytes = 1001 * models.text.encode([""])[0].numel() * 4
+    a, g = (2 * 2 * 4 * int(np.prod(latent_shape(v, 16))) for v in vaes.values())  # 2 objects, mean and std, float32
+
+    def cached(kind, samples=10**6, budget=2**30, captions=many, objects=2):
+        enc, size = plan(kind, models.text, vaes, captions, objects, 1, 16, samples, budget)
+        assert size <= budget
+        return enc.cache_contexts, enc.cache_posteriors, size
+
+    assert cached("pair") == (True, ("albedo_vae", "geometry_vae"), context_bytes + a + g)
+    assert cached("base") == (True, ("albedo_vae",), context_bytes + a)
+    assert cached("vae") == (False, (), 0) and cached("albedo_vae") == (False, (), 0)
+    assert cached("pair", budget=0) == (False, (), 0)
+    # The contexts do not fit whole: the latents still do, and nothing is cached in part.
+    assert cached("pair", budget=a + g + context_bytes - 1) == (False, ("albedo_vae", "geometry_vae"), a + g)
+    # Read fewer than twice per entry on average: not worth a one-at-a-time first encoding.
+    assert cached("pair", samples=1999) == (False, ("albedo_vae", "geometry_vae"), a + g)
+    assert cached("pair", samples=3, captions={"a"}) == (False, (), 0)
+
+
+def test_dataset_cache_gives_the_fresh_arrays_and_keeps_its_budget(sample):
+    from gimdiff_cli.train.data import GIMDataset, read_items
+
+    items = read_items(sample["gims"])
+    stream = SampleStream(tuple(items), 0, 0, (0, 90, 180, 270), 0.0)
+    one = sum(a.nbytes for a in sample_arrays(items[0].path, 16, 0, "cossin"))
+    full, small, none = (GIMDataset(stream, 16, "cossin", b) for b in (2**30, one, 0))
+    for q in range(3 * len(items)):
+        spec = stream.spec(q)
+        want = sample_arrays(items[spec.index].path, 16, spec.rotation, "cossin")
+        for data in (full, small, none):
+            got = data[spec]
+            assert np.array_equal(got["geometry"], want[0]) and np.array_equal(got["albedo"], want[1])
+            assert (got["index"], got["rotation"]) == (spec.index, spec.rotation)
+    assert len(full._cache) == len(items) and len(small._cache) == 1 and not none._cache
+    assert full._used == len(items) * one and small._used <= one
+
+
+def test_training_with_caches_matches_training_without(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    cfg = short(sample, "stages.2.steps=8", "stages.3.steps=12", "data.rotations=[0]")
+    events = []
+    train(cfg, tmp_path / "cached", callback=events.append)
+    texts = [e["text"] for e in events if e["type"] == "message"]
+    assert any("stage 3 (pair)" in t and "caching contexts, albedo_vae posteriors, geometry_vae posteriors" in t
+               for t in texts), texts
+    train(apply_override(cfg, "data.cache_mb=0"), tmp_path / "plain")
+    for a, b in zip(rows(tmp_path / "cached"), rows(tmp_path / "plain"), strict=True):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4)
+    assert_same_weights(final_weights(tmp_path / "cached"), final_weights(tmp_path / "plain"), atol=1e-3)
+
+
 # -- training ----------------------------------------------------------------------------------
 
 

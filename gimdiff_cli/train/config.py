@@ -33,6 +33,10 @@ class DataConfig:
     # DataLoader worker processes. 0 reads in the training process: GIMs are small and a tiny run
     # gains nothing; use a few per GPU at 256 px and above. Results do not depend on it.
     num_workers: int = 0
+    # Memory (MiB, per process) for exact in-memory caches: text contexts and frozen-VAE posteriors
+    # in base and pair stages, then decoded training arrays (train/cache.py). Results do not
+    # depend on it; 0 turns caching off.
+    cache_mb: int = 2048
 
     def __post_init__(self) -> None:
         bad = [r for r in self.rotations if r not in (0, 90, 180, 270)]
@@ -40,6 +44,8 @@ class DataConfig:
             raise ValueError(f"rotations: want a non-empty list of 0, 90, 180, 270, got {list(self.rotations)}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers: want >= 0, got {self.num_workers}")
+        if self.cache_mb < 0:
+            raise ValueError(f"cache_mb: want >= 0, got {self.cache_mb}")
 
 
 @dataclass(frozen=True)

@@ -115,14 +115,24 @@ def _pool(xyz, mask, chart, albedo, f: int):
 def sample_arrays(path: Path, resolution: int, rotation: int, azimuth: str) -> tuple[np.ndarray, np.ndarray]:
     """One GIM file -> (geometry (C + 1, r, r), albedo (3, r, r)) float32, rotated by `rotation`
     quarter turns on the image axes (the same for both: they stay pixel-aligned)."""
+    return rotated(*unrotated_arrays(path, resolution, azimuth), rotation)
+
+
+def unrotated_arrays(path: Path, resolution: int, azimuth: str) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_arrays` before the rotation: (geometry (C + 1, r, r), albedo (3, r, r)) float32."""
     gim = load_gim(path)
     xyz, mask, albedo = resample_gim(gim.xyz, gim.mask, gim.chart, gim.albedo, resolution)
     pos = to_model_space(xyz, mask, azimuth)
     geometry = np.concatenate([pos, np.where(mask, 1.0, -1.0).astype(np.float32)[..., None]], -1)
-    k = int(rotation) % 4
-    geometry, albedo = np.rot90(geometry, k, axes=(0, 1)), np.rot90(albedo, k, axes=(0, 1))
     return (np.ascontiguousarray(geometry.transpose(2, 0, 1), dtype=np.float32),
             np.ascontiguousarray(albedo.transpose(2, 0, 1), dtype=np.float32) / 127.5 - 1.0)
+
+
+def rotated(geometry: np.ndarray, albedo: np.ndarray, rotation: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both (C, r, r) arrays turned by `rotation` quarter turns (counter-clockwise, as np.rot90)."""
+    k = int(rotation) % 4
+    return (np.ascontiguousarray(np.rot90(geometry, k, axes=(1, 2))),
+            np.ascontiguousarray(np.rot90(albedo, k, axes=(1, 2))))
 
 
 # -- the stateless order --------------------------------------------------------------------------
@@ -188,37 +198,51 @@ def micro_batch_size(batch_size: int, world: int, grad_accum: int, where: str = 
 
 
 class GIMDataset:
-    """Map-style dataset keyed by SampleSpec (a torch DataLoader's batch_sampler yields lists of them)."""
+    """Map-style dataset keyed by SampleSpec (a torch DataLoader's batch_sampler yields lists of them).
 
-    def __init__(self, stream: SampleStream, resolution: int, azimuth: str):
+    Decoded, resampled arrays are kept in memory up to `cache_bytes` (per process: each DataLoader
+    worker holds its own): reading and resampling a GIM is a pure function of its file, so a
+    cached sample is exactly a fresh one. Once the budget is full, new objects are read each time."""
+
+    def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0):
         self.stream, self.resolution, self.azimuth = stream, int(resolution), azimuth
+        self.cache_bytes, self._cache, self._used = int(cache_bytes), {}, 0
 
     def __getitem__(self, spec: SampleSpec) -> dict:
-        geometry, albedo = sample_arrays(self.stream.items[spec.index].path, self.resolution, spec.rotation, self.azimuth)
+        arrays = self._cache.get(spec.index)
+        if arrays is None:
+            arrays = unrotated_arrays(self.stream.items[spec.index].path, self.resolution, self.azimuth)
+            size = sum(a.nbytes for a in arrays)
+            if self._used + size <= self.cache_bytes:
+                self._cache[spec.index], self._used = arrays, self._used + size
+        geometry, albedo = rotated(*arrays, spec.rotation)
         return {"geometry": geometry, "albedo": albedo, "caption": spec.caption, "seed": spec.seed,
-                "timestep": spec.timestep}
+                "timestep": spec.timestep, "index": spec.index, "rotation": spec.rotation}
 
 
 def collate(samples: list[dict]) -> dict:
-    """Stack samples into a batch: tensors for arrays and numbers, a list for captions."""
+    """Stack samples into a batch: tensors for arrays and numbers, lists for captions, seeds and keys."""
     import torch
 
     return {"geometry": torch.from_numpy(np.stack([s["geometry"] for s in samples])),
             "albedo": torch.from_numpy(np.stack([s["albedo"] for s in samples])),
             "caption": [s["caption"] for s in samples],
             "seed": [s["seed"] for s in samples],
+            "index": [s["index"] for s in samples],
+            "rotation": [s["rotation"] for s in samples],
             "timestep": torch.tensor([s["timestep"] for s in samples], dtype=torch.long)}
 
 
 def micro_batches(stream: SampleStream, resolution: int, azimuth: str, *, start_step: int, steps: int, rank: int,
-                  world: int, grad_accum: int, batch_size: int, num_workers: int = 0):
-    """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order."""
+                  world: int, grad_accum: int, batch_size: int, num_workers: int = 0, cache_bytes: int = 0):
+    """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order.
+    cache_bytes: memory for decoded arrays, per process (GIMDataset)."""
     from torch.utils.data import DataLoader
 
     keys = ([stream.micro_batch(k, j, rank, world, grad_accum, batch_size) for j in range(grad_accum)]
             for k in range(start_step, steps))
     sampler = _Flatten(keys, (steps - start_step) * grad_accum)
-    return DataLoader(GIMDataset(stream, resolution, azimuth), batch_sampler=sampler, collate_fn=collate,
+    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes), batch_sampler=sampler, collate_fn=collate,
                       num_workers=num_workers)
 
 

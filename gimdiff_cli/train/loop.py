@@ -22,6 +22,7 @@ from typing import Callable
 import torch
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.train import cache
 from gimdiff_cli.train import checkpoint as ckpt
 from gimdiff_cli.train import stages
 from gimdiff_cli.train.config import StageConfig, TrainConfig, differences
@@ -207,9 +208,16 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     autocast = torch.autocast(dist.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
     stream = SampleStream(tuple(items), cfg.seed, i, cfg.data.rotations, cfg.caption_dropout,
                           models.schedule.num_train_timesteps)
+    budget = cfg.data.cache_mb * 2**20
+    # Sized on the whole stage (not what is left of it), so that a resumed run caches alike.
+    encodings, reserved = cache.plan(stage.kind, models.text, {n: models.module(n) for n in stages.VAE_KINDS.values()},
+                                     {c for item in items for c in item.captions}, len(items),
+                                     len(set(cfg.data.rotations)), stage.resolution,
+                                     stage.steps * stage.batch_size // dist.world, budget)
     loader = micro_batches(stream, stage.resolution, models.azimuth, start_step=start, steps=stage.steps,
                            rank=dist.rank, world=dist.world, grad_accum=stage.grad_accum,
-                           batch_size=stage.batch_size, num_workers=cfg.data.num_workers)
+                           batch_size=stage.batch_size, num_workers=cfg.data.num_workers,
+                           cache_bytes=(budget - reserved) // max(1, cfg.data.num_workers))
     batches = iter(loader)
     parts = stages.PARTS[stage.kind]
     # Sums since the last metrics row: loss, parts, grad norm, steps (saved in checkpoints, so that a
@@ -219,7 +227,8 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         acc += state["log_sums"].to(dist.device)
     last_loss, t_log, n_log = None, time.perf_counter(), 0
     emit({"type": "message", "text": f"stage {i} ({stage.kind}): steps {start}..{stage.steps} at "
-          f"{stage.resolution} px, batch {stage.batch_size} ({dist.world} x {stage.grad_accum} x {micro})"})
+          f"{stage.resolution} px, batch {stage.batch_size} ({dist.world} x {stage.grad_accum} x {micro})"
+          + (f", caching {encodings.describe()} ({reserved / 2**20:.0f} MiB)" if reserved else "")})
     for step in range(start, stage.steps):
         lr = lr_at(stage, step)
         for group in optimizer.param_groups:
@@ -227,7 +236,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         for j in range(stage.grad_accum):
             sync = j == stage.grad_accum - 1 or dist.world == 1
             with (contextlib.nullcontext() if sync else model.no_sync()), autocast:
-                inputs = stages.prepare(stage.kind, models, next(batches), dist.device)
+                inputs = stages.prepare(stage.kind, models, next(batches), dist.device, encodings)
                 loss, part = model(**inputs)
             (loss / stage.grad_accum).backward()
             acc[0] += loss.detach().double() / stage.grad_accum

@@ -199,12 +199,11 @@ def latent_shape(vae: nn.Module, resolution: int) -> tuple[int, int, int]:
     return (int(vae.config.latent_channels), resolution // f, resolution // f)
 
 
-def encode(vae: nn.Module, x: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-    """(x -> posterior sample with the given eps - shift) x scaling_factor, in float32."""
-    posterior = vae.encode(x).latent_dist
-    z = posterior.mean.float() + posterior.std.float() * eps
+def encode(vae: nn.Module, posterior: tuple[torch.Tensor, torch.Tensor], eps: torch.Tensor) -> torch.Tensor:
+    """Posterior (mean, std) and eps -> (mean + std eps - shift) x scaling_factor, in float32."""
+    mean, std = posterior
     shift = vae.config.get("shift_factor", None) or 0.0
-    return (z - shift) * float(vae.config.scaling_factor)
+    return (mean + std * eps - shift) * float(vae.config.scaling_factor)
 
 
 def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor):
@@ -215,8 +214,12 @@ def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tenso
 
 
 @torch.no_grad()
-def prepare(kind: str, models: Models, batch: dict, device: torch.device) -> dict:
-    """A collated batch (data.collate) -> the objective's keyword inputs, on `device`."""
+def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodings=None) -> dict:
+    """A collated batch (data.collate) -> the objective's keyword inputs, on `device`.
+    encodings: the stage's cache.FrozenEncodings (None: encode everything afresh)."""
+    from gimdiff_cli.train.cache import FrozenEncodings
+
+    enc = encodings or FrozenEncodings(models.text, {"albedo_vae": models.albedo_vae, "geometry_vae": models.geometry_vae})
     seeds, t = batch["seed"], batch["timestep"].to(device)
     res = batch["geometry"].shape[-1]
     if kind == "vae":
@@ -226,19 +229,23 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device) -> dic
     if kind == "albedo_vae":
         (eps,) = _noise(seeds, [latent_shape(models.albedo_vae, res)], device)
         return {"x": batch["albedo"].to(device), "mask": batch["geometry"][:, -1:].to(device), "eps": eps}
-    ctx = models.text.encode(batch["caption"])
+    ctx = enc.context(batch["caption"])
+    keys = list(zip(batch["index"], batch["rotation"])) if "index" in batch else None  # cache keys (data.collate)
+
+    def latents(name: str, eps: torch.Tensor) -> torch.Tensor:
+        vae = enc.vaes[name]
+        x = batch["geometry" if name == "geometry_vae" else "albedo"].to(device)
+        return encode(vae, enc.posterior(name, x, keys), eps)
+
     la = latent_shape(models.albedo_vae, res)
     if kind == "base":
         eps_a, noise_a = _noise(seeds, [la, la], device)
-        za = encode(models.albedo_vae, batch["albedo"].to(device), eps_a)
-        xa, target_a = _noised(models, za, noise_a, t)
+        xa, target_a = _noised(models, latents("albedo_vae", eps_a), noise_a, t)
         return {"xa": xa, "t": t, "ctx": ctx, "target_a": target_a}
     lg = latent_shape(models.geometry_vae, res)
     eps_a, eps_g, noise_a, noise_g = _noise(seeds, [la, lg, la, lg], device)
-    za = encode(models.albedo_vae, batch["albedo"].to(device), eps_a)
-    zg = encode(models.geometry_vae, batch["geometry"].to(device), eps_g)
-    xa, target_a = _noised(models, za, noise_a, t)
-    xg, target_g = _noised(models, zg, noise_g, t)
+    xa, target_a = _noised(models, latents("albedo_vae", eps_a), noise_a, t)
+    xg, target_g = _noised(models, latents("geometry_vae", eps_g), noise_g, t)
     return {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
 
 
