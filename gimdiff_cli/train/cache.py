@@ -26,6 +26,7 @@ encoding. Decoded training arrays are cached separately by `data.GIMDataset` in 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -92,19 +93,16 @@ def plan(kind: str, text, vaes: dict[str, nn.Module], captions: set[str], object
     gets no caches. captions: every caption of the data set ("" is added: caption dropout).
     samples: the samples this process draws in the stage (steps x its share of the batch).
     """
-    from gimdiff_cli.models.geometry_vae import vae_scale_factor
+    from gimdiff_cli.train.stages import latent_shape
 
     used = {"base": ("albedo_vae",), "pair": ("albedo_vae", "geometry_vae")}.get(kind)
     if used is None or budget_bytes <= 0:
         return FrozenEncodings(text, vaes), 0
-    wanted = []  # (what, entries, bytes when full)
-    sample = text.encode([""])
-    wanted.append(("contexts", len(captions | {""}), (len(captions | {""})) * sample[0].numel() * 4))
+    contexts = len(captions | {""})
+    wanted = [("contexts", contexts, contexts * text.encode([""])[0].numel() * 4)]  # (what, entries, bytes when full)
     for name in used:
-        vae = vaes[name]
-        h = resolution // vae_scale_factor(vae.config)
         entries = objects * rotations
-        wanted.append((name, entries, entries * 2 * int(vae.config.latent_channels) * h * h * 4))
+        wanted.append((name, entries, entries * 2 * math.prod(latent_shape(vaes[name], resolution)) * 4))
     on, total = [], 0
     for what, entries, size in sorted(wanted, key=lambda w: w[2]):  # the smallest first: most entries per byte
         if samples >= MIN_VISITS * entries and total + size <= budget_bytes:

@@ -210,7 +210,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
                           models.schedule.num_train_timesteps)
     budget = cfg.data.cache_mb * 2**20
     # Sized on the whole stage (not what is left of it), so that a resumed run caches alike.
-    encodings, reserved = cache.plan(stage.kind, models.text, {n: models.module(n) for n in stages.VAE_KINDS.values()},
+    encodings, reserved = cache.plan(stage.kind, models.text, models.vaes,
                                      {c for item in items for c in item.captions}, len(items),
                                      len(set(cfg.data.rotations)), stage.resolution,
                                      stage.steps * stage.batch_size // dist.world, budget)

@@ -55,6 +55,11 @@ class Models:
         return {"geometry_vae": self.geometry_vae, "albedo_vae": self.albedo_vae, "pair.geometry": self.pair.geometry,
                 "pair.communication": self.pair.communication, "pair.base": self.pair.base}[name]
 
+    @property
+    def vaes(self) -> dict[str, nn.Module]:
+        """Both VAEs by their checkpoint prefix."""
+        return {name: self.module(name) for name in VAE_KINDS.values()}
+
     def freeze_all(self) -> None:
         for m in (self.pair, self.albedo_vae, self.geometry_vae, getattr(self.text, "model", None)):
             if isinstance(m, nn.Module):  # a sentence encoder runs in onnxruntime: nothing to freeze
@@ -219,7 +224,7 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
     encodings: the stage's cache.FrozenEncodings (None: encode everything afresh)."""
     from gimdiff_cli.train.cache import FrozenEncodings
 
-    enc = encodings or FrozenEncodings(models.text, {"albedo_vae": models.albedo_vae, "geometry_vae": models.geometry_vae})
+    enc = encodings or FrozenEncodings(models.text, models.vaes)
     seeds, t = batch["seed"], batch["timestep"].to(device)
     res = batch["geometry"].shape[-1]
     if kind == "vae":
