@@ -246,6 +246,7 @@ def main() -> None:
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float, help="as generate's option (default: --guidance)")
     ap.add_argument("--min-chart-pixels", type=int, help="as generate's option (default: one latent cell)")
+    ap.add_argument("--smooth", type=int, help="as generate's option (default: the model's, else 0)")
     ap.add_argument("--captions", type=Path, help="training captions.jsonl: prompts found there are reported")
     ap.add_argument("--grid", type=Path, help="PNG: two samples' figure rows per category")
     ap.add_argument("--json", type=Path)
@@ -271,6 +272,7 @@ def main() -> None:
         print(f"prompts also in the training captions: {clash or 'none'}")
     refs = references()
     backend = open_backend(model)
+    smooth = args.smooth if args.smooth is not None else int(backend.settings.get("defaults", {}).get("smooth", 0))
     samples, grid = [], collections.defaultdict(list)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -278,7 +280,7 @@ def main() -> None:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
                                                         geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
-                mesh = extract_mesh(gim)
+                mesh = extract_mesh(gim, smooth=smooth)
                 row = {"prompt": prompt, "category": category, "colour": colour, "seed": seed,
                        "parts": len(mesh.parts), "faces": mesh.num_faces}
                 if mesh.parts:

@@ -1,7 +1,7 @@
 # The embedded default model (docs/default-model.md): the paper's recipe in miniature, on a CPU.
 #
 #   python -m gimdiff_cli.train.default_data runs/default      # synth -> convert (64 px) -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the seven stages below (about 1 h 45 min, 2 cores)
+#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (about 1 h 45 min, 2 cores)
 #   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
 #
 # Relative paths are taken from the working directory (run from the repository root).
@@ -13,18 +13,18 @@ data:
 
 base:
   path: runs/default/tiny_sd      # UNet (32, 64, 128), VAE factor 4, the MiniLM sentence encoder (default_data.py)
+  # Geometry as lossless 4x4 pixel patches (80 channels a latent pixel), the geometry branch predicting
+  # x0: at 64 px a CPU-trained geometry VAE moved positions by a whole pixel spacing (issue 14).
+  geometry_encoding: patch
 
 stages:
-  # Geometry VAE, then the base's own VAE (it starts random: a base made from scratch).
-  - {kind: vae,        resolution: 64, batch_size: 16, steps: 1200, lr: 1.0e-3, warmup: 50}
-  - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 800,  lr: 1.0e-3, warmup: 50}
+  # The base's own VAE (it starts random: a base made from scratch). The geometry needs none (patches).
+  - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 1600, lr: 1.0e-3, warmup: 50, lr_schedule: cosine}
   # The base: text -> albedo latents, trained here and then frozen (it stands in for Stable Diffusion).
   - {kind: base,       resolution: 64, batch_size: 32, steps: 2500, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
-  # The method: frozen base, geometry branch + exchange layers, loss on both latents.
-  - {kind: pair,       resolution: 64, batch_size: 32, steps: 2000, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
-  - {kind: pair,       resolution: 64, batch_size: 32, steps: 2000, lr: 2.0e-4, warmup: 50, lr_schedule: cosine}
-  - {kind: pair,       resolution: 64, batch_size: 32, steps: 2500, lr: 3.0e-4, warmup: 50, lr_schedule: cosine}
-  - {kind: pair,       resolution: 64, batch_size: 32, steps: 4500, lr: 3.0e-4, warmup: 50, lr_schedule: cosine}
+  # The method: frozen base, geometry branch + exchange layers, loss on both streams.
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 6000, lr: 5.0e-4, warmup: 200, lr_schedule: cosine}
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 4000, lr: 2.0e-4, warmup: 50, lr_schedule: cosine}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}

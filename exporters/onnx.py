@@ -288,7 +288,8 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
     """Export the torch bundle at `bundle` to an ONNX bundle at `out` (written to a temporary folder
     beside it and renamed into place when complete and checked).
 
-    fp16: the pair and both decoders in float16 (for GPUs); the text encoder stays float32 (the
+    fp16: the pair and the albedo decoder in float16 (for GPUs); the geometry decoder (positions)
+        and the text encoder stay float32 (the
         legacy exporter gives CLIP's fp16 LayerNormalization mixed input types, which onnxruntime
         rejects; it runs twice per generation, so its precision costs nothing).
     progress: called with one line per step (export, check errors).
@@ -386,13 +387,16 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
             PAIR_INPUTS, PAIR_OUTPUTS, axes, [pair_case(2, latent), pair_case(3, small)], dtype)
 
         # the two decoders, latent normalisation included
+        # The geometry decoder stays float32 under --fp16: float16 rounds model-space positions by
+        # about 5e-4, a fifth of the pixel spacing at 768 px; the albedo decoder's 8-bit output does not care.
         for graph, vae, channels in (("albedo_vae", src.albedo_vae, ca), ("geometry_vae", src.geometry_vae, cg)):
             ref = DecoderGraph(vae)
-            z = torch.from_numpy(rng.standard_normal((2, channels, latent, latent), dtype=np.float32)).to(tdt)
+            gdt, gtype = (tdt, dtype) if graph == "albedo_vae" else (torch.float32, "float32")
+            z = torch.from_numpy(rng.standard_normal((2, channels, latent, latent), dtype=np.float32)).to(gdt)
             cases = [{"latent": rng.standard_normal((b, channels, s, s), dtype=np.float32)}
                      for b, s in ((2, latent), (1, small))]
-            run(graph, DecoderGraph(half(vae)), ref, (z,), f"{graph}/decoder.onnx", DECODER_INPUTS,
-                DECODER_OUTPUTS, _dynamic(DECODER_INPUTS + DECODER_OUTPUTS, spatial), cases, dtype,
+            run(graph, DecoderGraph(half(vae) if graph == "albedo_vae" else vae), ref, (z,), f"{graph}/decoder.onnx",
+                DECODER_INPUTS, DECODER_OUTPUTS, _dynamic(DECODER_INPUTS + DECODER_OUTPUTS, spatial), cases, gtype,
                 {"scaling_factor": ref.scale, "shift_factor": ref.shift, "scaling_in_graph": True,
                  "out_channels": int(vae.config.out_channels)})
 

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from gimdiff_cli.gim import GeometryImage, from_model_space
-from gimdiff_cli.sampling import SAMPLERS, Schedule, guided
+from gimdiff_cli.sampling import SAMPLERS, guided, sampling_schedule, with_geometry_prediction
 
 MASK_THRESHOLD = 0.0  # the mask channel is trained towards +1 inside charts and -1 outside
 
@@ -63,11 +63,14 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     timings["text"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    schedule = Schedule.from_config(backend.scheduler_config)
+    schedule, _ = sampling_schedule(backend.scheduler_config)  # clean last step, trailing for zero SNR
     timesteps = schedule.sampling_timesteps(steps)
     channels = backend.albedo_channels + backend.geometry_channels
     x = backend.initial_noise((b, channels, resolution // factor, resolution // factor), req.seed)
-    model = guided(backend.pair, uncond_cond=context, scale=scale, geometry_scale=geometry_scale,
+    # A patch-codec geometry stream predicts x0; the sampler and guidance see the schedule's type.
+    pair = with_geometry_prediction(backend.pair, schedule, backend.albedo_channels,
+                                    backend.settings.get("latents", {}).get("geometry_prediction"))
+    model = guided(pair, uncond_cond=context, scale=scale, geometry_scale=geometry_scale,
                    rescale=rescale, split=backend.albedo_channels)
     callback = (lambda i, t, x_, x0: progress(i + 1, len(timesteps))) if progress else None
     x = sampler(model, x, schedule, timesteps, callback=callback)

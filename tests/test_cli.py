@@ -134,3 +134,49 @@ def test_convert_bad_input_and_usage(tmp_path):
     assert out.returncode == 2 and "want a file ending in .npz" in out.stderr
     out = run("convert", tmp_path, "-o", tmp_path / "out", "--shard", "3/2")
     assert out.returncode == 2 and "want 0 <= I < N" in out.stderr
+
+
+def test_smooth_and_jump_guard_options_reach_the_extractor(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import gimdiff_cli.mesh as mesh
+    from gimdiff_cli.cli import main
+    from gimdiff_cli.mesh.triangulate import DEFAULT_MAX_EDGE_RATIO
+
+    seen, real = [], mesh.extract_mesh
+    monkeypatch.setattr(mesh, "extract_mesh", lambda gim, **kw: seen.append(kw) or real(gim, **kw))
+    runner = CliRunner()
+    plain = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "a.glb")])
+    assert plain.exit_code == 0, plain.output
+    smooth = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "b.glb"),
+                                  "--smooth", "2", "--max-edge-ratio", "0"])
+    assert smooth.exit_code == 0, smooth.output
+    assert [(kw["smooth"], kw["max_edge_ratio"]) for kw in seen] == [(0, DEFAULT_MAX_EDGE_RATIO), (2, 0.0)]
+    assert (tmp_path / "a.glb").read_bytes() != (tmp_path / "b.glb").read_bytes(), "smoothing moved vertices"
+    assert runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "c.glb"), "--smooth", "-1"]).exit_code == 2
+
+
+def test_generate_takes_smooth_from_the_bundle_unless_given(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import gimdiff_cli.mesh as mesh
+    import gimdiff_cli.runtime as runtime
+    from gimdiff_cli.cli import main
+
+    if not (REPO / "gimdiff_cli" / "assets" / "default_model" / "onnx" / "gimdiff_bundle.json").is_file():
+        pytest.skip("the embedded default model is not shipped in this checkout")
+    seen, real_extract, real_open = [], mesh.extract_mesh, runtime.open_backend
+
+    def open_with_smooth(*args, **kwargs):  # a bundle whose defaults ask for smoothing
+        engine = real_open(*args, **kwargs)
+        engine.settings = {**engine.settings, "defaults": {**engine.settings.get("defaults", {}), "smooth": 3}}
+        return engine
+
+    monkeypatch.setattr(mesh, "extract_mesh", lambda gim, **kw: seen.append(kw["smooth"]) or real_extract(gim, **kw))
+    monkeypatch.setattr(runtime, "open_backend", open_with_smooth)
+    monkeypatch.delenv("GIMDIFF_MODEL", raising=False)
+    runner = CliRunner()
+    for extra in ([], ["--smooth", "0"], ["--smooth", "1"]):
+        out = runner.invoke(main, ["generate", "a red mug", "-o", str(tmp_path / "m.glb"), "--steps", "2", *extra])
+        assert out.exit_code == 0, out.output
+    assert seen == [3, 0, 1]

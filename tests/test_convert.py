@@ -157,3 +157,20 @@ def test_real_meshes_convert_faithfully(name):
     assert res.gim.valid_pixels > 1000
     assert q["chamfer_pct"] < 0.5, q
     assert 0.95 < q["area_ratio"] < 1.05, q
+
+
+@pytest.mark.parametrize("gap", [2, 4, 6])
+def test_chart_gap_keeps_charts_that_many_pixels_apart(tmp_path, gap):
+    """--chart-gap: no two charts come closer than `gap` empty pixels along a row or column
+    (Chebyshev distance > gap between any two pixels of different charts)."""
+    from scipy import ndimage
+
+    path = save(cube_six_islands(), tmp_path / "cube.glb")
+    gim = convert_mesh(path, resolution=64, gap=gap).gim
+    assert len(gim.chart_ids) == 6
+    for c in gim.chart_ids:
+        grown = ndimage.binary_dilation(gim.chart == c, np.ones((2 * gap + 1, 2 * gap + 1), bool))
+        others = (gim.chart >= 0) & (gim.chart != c)
+        assert not (grown & others).any(), f"chart {c} lies within {gap} px of another"
+    with pytest.raises(InputError, match="chart gap 0"):
+        convert_mesh(path, resolution=64, gap=0)

@@ -166,3 +166,26 @@ def test_charts_smaller_than_a_latent_cell_are_dropped():
     assert kept.valid_pixels == 100 and len(kept.chart_ids) == 1
     every = to_gim(albedo, geometry, "cossin", meta={}, min_chart_pixels=0)
     assert every.valid_pixels == 109 and len(every.chart_ids) == 2
+
+
+def test_bf16_unets_keep_a_float32_sampler_state_and_decode_positions_in_float32(bundle):
+    """--dtype bfloat16 (issue 16): only the UNets run in bf16. The sampler state, the guidance
+    arithmetic and the geometry decoding stay float32, so the result is nearer the float32 one than
+    a bf16 state would be."""
+    fp32, bf16 = open_backend(bundle["path"], dtype="float32"), open_backend(bundle["path"], dtype="bfloat16")
+    assert bf16.dtype == torch.bfloat16 and bf16.bundle.geometry_vae.dtype == torch.float32
+    req = GenerateRequest(prompt="a red mushroom", seed=3, steps=4, resolution=16)
+    a = generate(fp32, req).gims[0]
+    b = generate(bf16, req).gims[0]
+    x = bf16.initial_noise((1, 8, 8, 8), 0)
+    assert x.dtype == torch.float32
+    out = bf16.pair(x, 999, bf16.encode_text([""]))
+    assert out.dtype == torch.float32
+    # the same latents decode to the same positions on both
+    _, g32 = fp32.decode(x)
+    _, g16 = bf16.decode(x)
+    np.testing.assert_array_equal(g32, g16)
+    both = a.mask & b.mask
+    assert both.any() and (a.mask != b.mask).mean() < 0.1
+    # bf16 rounds at ~3 significant digits; whole-pipeline differences stay well under that of the state itself
+    assert np.abs(a.xyz[both] - b.xyz[both]).mean() < 0.05

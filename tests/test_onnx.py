@@ -244,6 +244,7 @@ def test_export_command_and_fp16_with_external_data(bundles, tmp_path):
     index = read_index(tmp_path / "fp16")
     assert index["onnx"]["dtype"] == "float16"
     assert index["onnx"]["graphs"]["text_encoder"]["dtype"] == "float32"
+    assert index["onnx"]["graphs"]["geometry_vae"]["dtype"] == "float32"  # positions never round to fp16
     for name, graph in index["onnx"]["graphs"].items():
         side = tmp_path / "fp16" / graph["file"]
         assert graph["external_data"] == side.name + ".data" and side.with_name(graph["external_data"]).is_file()

@@ -430,3 +430,34 @@ def test_guided_model_drives_a_sampler():
                scale=3.0, split=4)
     out = sample_dpmpp_2m(m, x, sched, sched.sampling_timesteps(8))
     assert out.shape == x.shape and out.dtype == np.float32 and np.all(np.isfinite(out))
+
+
+def test_sampling_schedule_ends_clean_and_starts_zero_snr_at_pure_noise():
+    """What generate samples with (issue 16): a DDIM-family config that ends at alpha_bar[0]
+    (SD 2.1's set_alpha_to_one: false) leaves sigma ~0.03 of noise in the result; the sampling
+    schedule ends on the clean prediction instead, and a zero-SNR v-prediction base whose config
+    says "leading" (SD 2.1's own, steps_offset 1) samples from T - 1 with trailing spacing."""
+    from gimdiff_cli.sampling import sampling_schedule
+
+    sd21 = {**ZSNR, "timestep_spacing": "leading", "steps_offset": 1, "set_alpha_to_one": False}
+    raw = Schedule.from_config(sd21)
+    assert raw.sampling_timesteps(25)[0] == 961 and raw.final_alpha_cumprod < 1
+    sched, notes = sampling_schedule(sd21)
+    assert sched.sampling_timesteps(25)[0] == 999 and sched.final_alpha_cumprod == 1.0
+    assert len(notes) == 2 and "clean prediction" in notes[0] and "trailing" in notes[1]
+    np.testing.assert_array_equal(sched.alphas_cumprod, raw.alphas_cumprod)
+    # The residual noise is gone: a model that knows x0 ends exactly on it.
+    x0 = np.full((1, 2, 4, 4), 0.3)
+    def know_x0(x, t):
+        a, s = sched.alpha_sigma(t)
+        return a * (x - a * x0) / s - s * x0  # v of x at level t for this x0
+    x = np.random.default_rng(0).standard_normal(x0.shape)
+    ts = sched.sampling_timesteps(25)
+    np.testing.assert_allclose(sample_dpmpp_2m(know_x0, x, sched, ts), x0, atol=1e-9)
+    left = sample_dpmpp_2m(know_x0, x, dataclasses.replace(sched, final_alpha_cumprod=raw.final_alpha_cumprod), ts)
+    assert np.abs(left - x0).max() > 1e-2, "ending at alpha_bar[0] leaves noise"
+    # An SD 1.5 config (epsilon, not zero SNR) keeps its spacing; it too ends clean.
+    sd, notes = sampling_schedule(SD15)
+    assert sd.timestep_spacing == "leading" and sd.steps_offset == 1 and sd.final_alpha_cumprod == 1.0
+    assert len(notes) == 1
+    assert sampling_schedule(ZSNR)[1] == []

@@ -30,9 +30,14 @@ def output_suffix(allowed: tuple[str, ...]):
     return check
 
 
-def mesh_options(command):
+def mesh_options(command=None, smooth_default: int | None = 0):
     """The options every command that writes a mesh shares: parts, stitching, normals, budget,
-    and the preview picture. Read them back with `mesh_settings`."""
+    smoothing, the jump guard and the preview picture. Read them back with `mesh_settings`.
+    `smooth_default` None leaves --smooth unset unless given (generate takes the bundle's)."""
+    if command is None:
+        return lambda f: mesh_options(f, smooth_default)
+    smooth_help = "Smooth positions within each chart for N iterations before triangulating (0 = off; docs/mesh.md)"
+    smooth_help += "." if smooth_default is not None else "; default: the model's, else 0."
     options = [
         click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart."),
         click.option("--stitch/--no-stitch", default=True, show_default=True,
@@ -40,6 +45,11 @@ def mesh_options(command):
         click.option("--crease-angle", default=60.0, show_default=True, type=click.FloatRange(0, 180),
                      help="Normals: keep edges sharper than this (degrees) hard; 180 smooths everything."),
         click.option("--max-faces", type=click.IntRange(1, None), help="Polygon budget: decimate the parts in proportion."),
+        click.option("--smooth", type=click.IntRange(0, 100), default=smooth_default, metavar="N",
+                     show_default=smooth_default is not None, help=smooth_help),
+        click.option("--max-edge-ratio", default=16.0,  # mesh.triangulate.DEFAULT_MAX_EDGE_RATIO (a test checks)
+                     show_default=True, type=click.FloatRange(0, None), metavar="K",
+                     help="Drop faces with an edge over K times the chart's median pixel spacing (jumps; 0 = off)."),
         click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
                      help="Also write a PNG: albedo atlas | textured render | clay render."),
         click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview."),
@@ -50,8 +60,10 @@ def mesh_options(command):
 
 
 def mesh_settings(options: dict) -> tuple[dict, str | None, float]:
-    """Pop the `mesh_options` values -> (extract_mesh keyword arguments, preview path, explode)."""
+    """Pop the `mesh_options` values -> (extract_mesh keyword arguments, preview path, explode).
+    `smooth` is None when the command left it unset (generate fills in the model's default)."""
     crease = options.pop("crease_angle")
     extract = {"merge_parts": options.pop("merge_parts"), "stitch": options.pop("stitch"),
-               "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces")}
+               "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces"),
+               "smooth": options.pop("smooth"), "max_edge_ratio": options.pop("max_edge_ratio")}
     return extract, options.pop("preview"), options.pop("explode")

@@ -37,20 +37,23 @@ def _shard(ctx, param, value):
 @click.option("--shard", default=None, callback=_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
 @click.option("--captions", type=click.Path(exists=True, dir_okay=False),
               help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
-def convert(mesh, output, resolution, preview, explode, report, min_manual_uv, workers, shard, captions) -> None:
+@click.option("--chart-gap", default=2, show_default=True, type=click.IntRange(1, 64),
+              help="Empty pixels between charts (training data for a model of latent factor f: f).")
+def convert(mesh, output, resolution, preview, explode, report, min_manual_uv, workers, shard, captions,
+            chart_gap) -> None:
     """Convert a textured mesh (GLB, glTF, OBJ, PLY, ...) into a geometry image, charts taken
     from its own UV atlas; or every mesh under a folder, writing OUTDIR/manifest.jsonl."""
     if Path(mesh).is_dir():
         if preview:
             raise click.BadParameter("--preview takes one mesh, not a folder", param_hint="--preview")
-        _convert_folder(Path(mesh), Path(output), resolution, workers, shard, captions, report, min_manual_uv)
+        _convert_folder(Path(mesh), Path(output), resolution, workers, shard, captions, report, min_manual_uv, chart_gap)
         return
     if Path(output).suffix.lower() != ".npz":
         raise click.BadParameter(f"{output}: want a file ending in .npz", param_hint="-o")
-    _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv)
+    _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv, chart_gap)
 
 
-def _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv) -> None:
+def _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv, gap) -> None:
     from exporters import atomic_write_bytes
     from exporters.png import png_bytes
     from gimdiff_cli.convert.pipeline import convert_mesh
@@ -58,7 +61,7 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
     from gimdiff_cli.preview import gim_figure
 
     start = time.perf_counter()
-    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv)
+    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv, gap=gap)
     r = result.report
     for w in r["warnings"]:
         message(f"warning: {w}")
@@ -76,7 +79,7 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
     written(paths)
 
 
-def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv) -> None:
+def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv, gap) -> None:
     from gimdiff_cli.convert.batch import MANIFEST, run_batch
 
     def progress(n: int, total: int, row: dict) -> None:
@@ -85,7 +88,7 @@ def _convert_folder(root, outdir, resolution, workers, shard, captions, report, 
 
     summary = run_batch(root, outdir, resolution=resolution, workers=workers, shard=shard,
                         captions=Path(captions) if captions else None, report=report,
-                        min_manual_uv=min_manual_uv, progress=progress)
+                        min_manual_uv=min_manual_uv, progress=progress, gap=gap)
     message(f"{summary.ok} converted, {summary.skipped} skipped, {summary.errors} failed, "
             f"{summary.already_done} already done -> {outdir / MANIFEST}")
     written([row["output"] for row in summary.rows if row["status"] == "ok"] + [outdir / MANIFEST])

@@ -39,7 +39,7 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--backend", default="auto", show_default=True, type=click.Choice(["auto", "torch", "onnx"]))
 @click.option("--save-gim", type=click.Path(dir_okay=False), callback=output_suffix((".npz",)),
               help="Also write the decoded GIM (always, even when no surface survives).")
-@mesh_options
+@mesh_options(smooth_default=None)
 @click.option("--ip-adapter", type=click.Path(exists=True, dir_okay=False),
               help="A local diffusers-format IP-Adapter .safetensors for the base (image_encoder/ beside it).")
 @click.option("--style-image", type=click.Path(exists=True, dir_okay=False), help="The style image for --ip-adapter.")
@@ -75,6 +75,8 @@ def generate(prompt, output, model, seed, steps, guidance, geometry_guidance, gu
                            label="gimdiff: sampling", file=click.get_text_stream("stderr")) as bar:
         result = run(engine, req, progress=lambda i, n: bar.update(1))
     settings, preview, explode = mesh_settings(options)
+    if settings["smooth"] is None:  # the bundle's choice: a model that makes stair-stepped charts says so
+        settings["smooth"] = int(engine.settings.get("defaults", {}).get("smooth", 0))
     paths, empty = [], []
     for k, gim in enumerate(result.gims):
         if save_gim:

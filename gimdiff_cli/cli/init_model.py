@@ -14,13 +14,25 @@ from gimdiff_cli.cli._output import message, written
 @click.option("--geometry-cross-attention", is_flag=True,
               help="Keep text cross-attention in the geometry branch (the paper removes it).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the fresh geometry branch and VAE.")
-def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int) -> None:
+@click.option("--geometry-encoding", default="vae", show_default=True, type=click.Choice(["vae", "patch"]),
+              help="vae: a geometry VAE (the paper's, trained by a `vae` stage); patch: lossless pixel patches, "
+                   "the geometry branch predicting the clean sample (small GIMs, docs/bundle.md).")
+def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int, geometry_encoding: str) -> None:
     """Pair the base's frozen UNet with a fresh geometry clone, a fresh geometry VAE and zero
     exchange layers, ready for `gimdiff train`."""
     from gimdiff_cli.models.init_model import init_model as build
 
-    path, warnings = build(base, output, geometry_cross_attention=geometry_cross_attention, seed=seed)
+    path, warnings = build(base, output, geometry_cross_attention=geometry_cross_attention, seed=seed,
+                           geometry_encoding=geometry_encoding)
     for w in warnings:
         message(f"warning: {base}: {w}")
+    import json
+
+    from gimdiff_cli.models.bundle import read_index
+    from gimdiff_cli.sampling.schedule import sampling_schedule
+
+    scheduler = json.loads((path / read_index(path)["components"]["scheduler"] / "scheduler_config.json").read_text())
+    for note in sampling_schedule(scheduler)[1]:  # the documented departures from the base's config
+        message(f"note: sampling: {note}")
     message(f"bundle written to {path} (untrained geometry branch: train it with `gimdiff train`)")
     written([path])

@@ -110,16 +110,16 @@ def read_manifest(outdir: Path) -> dict[str, dict]:
     return rows
 
 
-def convert_one(task: tuple[str, str, str, int, float, bool]) -> dict:
+def convert_one(task: tuple[str, str, str, int, float, bool, int]) -> dict:
     """Convert one input in a worker process -> its manifest row (never raises)."""
-    src, rel, out, resolution, min_manual_uv, report = task
+    src, rel, out, resolution, min_manual_uv, report, gap = task
     from gimdiff_cli.convert.pipeline import Rejected, convert_mesh
     from gimdiff_cli.gim import save_gim
 
     start = time.perf_counter()
     row: dict = {"source": rel, "output": None, "status": "error", "reason": None}
     try:
-        result = convert_mesh(src, resolution=resolution, min_manual_uv=min_manual_uv)
+        result = convert_mesh(src, resolution=resolution, min_manual_uv=min_manual_uv, gap=gap)
         if report:
             from gimdiff_cli.convert.quality import conversion_quality
 
@@ -144,8 +144,12 @@ def convert_one(task: tuple[str, str, str, int, float, bool]) -> dict:
 
 def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int = 1,
               shard: tuple[int, int] = (0, 1), captions: Path | None = None, report: bool = False,
-              min_manual_uv: float = 0.0, progress: Callable[[int, int, dict], None] | None = None) -> BatchSummary:
-    """Convert every mesh under `root` into `outdir` (module docstring); returns the counts."""
+              min_manual_uv: float = 0.0, progress: Callable[[int, int, dict], None] | None = None,
+              gap: int | None = None) -> BatchSummary:
+    """Convert every mesh under `root` into `outdir` (module docstring); returns the counts.
+    gap: empty pixels between charts (None: convert_mesh's default)."""
+    from gimdiff_cli.convert.pipeline import GAP_PIXELS
+
     from exporters.atomic import remove_stale_temporaries
 
     outdir.mkdir(parents=True, exist_ok=True)
@@ -161,7 +165,7 @@ def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int =
         if prev and prev.get("status") == "ok" and out.is_file():
             summary.already_done += 1
             continue
-        tasks.append((str(src), rel, str(out), resolution, min_manual_uv, report))
+        tasks.append((str(src), rel, str(out), resolution, min_manual_uv, report, GAP_PIXELS if gap is None else gap))
     manifest = os.open(outdir / MANIFEST, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     try:
         for n, row in enumerate(_run(tasks, workers), 1):

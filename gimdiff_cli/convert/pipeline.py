@@ -43,8 +43,12 @@ class ConvertResult:
     report: dict = field(default_factory=dict)
 
 
-def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: float = 0.0) -> ConvertResult:
+def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: float = 0.0,
+                 gap: int = GAP_PIXELS) -> ConvertResult:
     """Convert the mesh at `path` into a resolution x resolution GIM (module docstring).
+
+    gap: empty pixels kept between charts (>= 1; 2 by default). A diffusion model over latents of
+    factor f separates charts more easily when they are at least f apart (the default model's data).
 
     Raises InputError for a file that cannot be converted and Rejected when the hand-unwrapped
     area fraction is below `min_manual_uv`.
@@ -52,6 +56,8 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
     start = time.process_time()
     if resolution < 8:
         raise InputError(f"resolution {resolution} is too small (want at least 8)")
+    if gap < 1:
+        raise InputError(f"chart gap {gap} is too small (want at least 1, so that no 2x2 block touches two charts)")
     mesh = load_mesh(path)
     charts = build_charts(mesh)
     if not charts.num_charts:
@@ -59,7 +65,7 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
     if charts.hand_area_fraction < min_manual_uv:
         raise Rejected(f"{path}: {charts.hand_area_fraction:.1%} of the surface has hand-made UVs, "
                        f"below --min-manual-uv {min_manual_uv:.0%}")
-    packing, tri_px, raster = _layout_and_raster(charts, resolution)
+    packing, tri_px, raster = _layout_and_raster(charts, resolution, gap)
     unwrap = np.zeros(mesh.num_faces, bool)
     reunwrapped = 0
     for _ in range(REUNWRAP_ROUNDS):
@@ -71,7 +77,7 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
         unwrap[charts.face[np.isin(charts.chart, overlapping)]] = True
         reunwrapped += int(len(overlapping))
         charts = build_charts(mesh, unwrap=unwrap)
-        packing, tri_px, raster = _layout_and_raster(charts, resolution)
+        packing, tri_px, raster = _layout_and_raster(charts, resolution, gap)
     if (raster.coverage > 1).any():
         raise InputError(f"{path}: UV layout is not injective even after re-unwrapping "
                          f"({int((raster.coverage > 1).sum())} pixels covered twice)")
@@ -95,13 +101,13 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
         "cpu_seconds": round(time.process_time() - start, 3),
     }
     if lost:
-        report["warnings"].append(f"{path}: {lost} charts are under {GAP_PIXELS} pixels at this resolution and may vanish")
+        report["warnings"].append(f"{path}: {lost} charts are under {gap} pixels at this resolution and may vanish")
     gim = GeometryImage(xyz=gim.xyz, mask=gim.mask, albedo=gim.albedo, chart=gim.chart,
                         meta={**gim.meta, "convert": {k: v for k, v in report.items() if k != "cpu_seconds"}})
     return ConvertResult(gim=gim, report=report)
 
 
-def _layout_and_raster(charts: Charts, resolution: int) -> tuple[Packing, np.ndarray, Raster]:
+def _layout_and_raster(charts: Charts, resolution: int, gap: int) -> tuple[Packing, np.ndarray, Raster]:
     """Rotate, pack and rasterise the charts -> (packing, (M, 3, 2) corners in raster pixel
     coordinates, raster)."""
     coords = charts.coords.copy()
@@ -115,7 +121,7 @@ def _layout_and_raster(charts: Charts, resolution: int) -> tuple[Packing, np.nda
     lo = np.stack([np.minimum.reduceat(flat[:, d], starts * 3) for d in range(2)], 1)
     hi = np.stack([np.maximum.reduceat(flat[:, d], starts * 3) for d in range(2)], 1)
     local = flat - lo[corner_chart]
-    packing = pack_charts(hi - lo, resolution, gap=GAP_PIXELS, margin=BOUNDARY_RINGS,
+    packing = pack_charts(hi - lo, resolution, gap=gap, margin=BOUNDARY_RINGS,
                           triangles=local.reshape(-1, 3, 2), chart_of_triangle=charts.chart)
     size = (hi - lo)[corner_chart]
     turned = packing.turned[corner_chart]

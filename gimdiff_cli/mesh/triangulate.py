@@ -17,6 +17,12 @@ The four possible triangles of a block are exactly the two of each diagonal spli
 
 so each is emitted where its three corners agree on a chart and either the fourth corner does
 not (the 3-valid cases) or all four agree and its diagonal is the shorter one.
+
+The jump guard (`max_edge_ratio` k > 0) then drops every triangle with an edge longer than k times
+its chart's reference spacing: the median 3D distance between 4-neighbour pixels of the chart, or
+of the whole object where that is larger (a squeezed sliver chart has a tiny median of its own).
+A generated GIM's pixels can jump across space inside one chart, and the faces across such a jump
+span parts. docs/mesh.md has the measurements behind the default k = 16.
 """
 
 from __future__ import annotations
@@ -27,13 +33,21 @@ from gimdiff_cli.mesh.parts import MeshPart, MeshParts, label_mask_components
 from gimdiff_cli.mesh.texture import bleed_texture
 
 
+# Real converted meshes (../shared/meshes at 256 and 512 px) have faces up to 16.4 reference
+# spacings long (spot's stretched islands): 16 drops 1 face of 3.7M over 18 GIMs (docs/mesh.md).
+DEFAULT_MAX_EDGE_RATIO = 16.0
+
+
 def triangulate_gim(
-    xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray | None = None
+    xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray | None = None, max_edge_ratio: float = 0.0
 ) -> tuple[list[MeshPart], np.ndarray]:
     """Triangulate a GIM into one part per chart.
 
     xyz: (H, W, 3) float32 positions; mask: (H, W) bool; chart: (H, W) int ids >= 0 inside the
-    mask (-1 outside), or None to use the 4-connected components of the mask.
+    mask (-1 outside), or None to use the 4-connected components of the mask. max_edge_ratio:
+    the jump guard's k (module docstring; 0 = off, the plain Sander triangulation; extract_mesh
+    turns it on). Every valid pixel of a chart that keeps a triangle stays a vertex, even where
+    the guard took all of its own triangles (as lone pixels are kept).
     Returns (parts, pixel_of_vertex): parts in increasing chart id, named part_000, ...; charts
     that yield no triangle are left out (their pixels cannot form a surface). pixel_of_vertex is
     (sum V,) int64, the flat pixel index (i * W + j) of every vertex, parts concatenated in order.
@@ -78,6 +92,9 @@ def triangulate_gim(
             faces_px[rows, k] = p0 + offset[corner]
         face_label[rows] = np.take(flat, p0 + offset[corners[0]])
         start += len(p0)
+    if max_edge_ratio > 0 and len(faces_px):
+        keep = _short_faces(xyz, labels, num_labels, faces_px, face_label, max_edge_ratio)
+        faces_px, face_label = faces_px[keep], face_label[keep]
     return _split_parts(xyz, labels, num_labels, faces_px, face_label)
 
 
@@ -89,6 +106,39 @@ def _squared_diagonal(xyz: np.ndarray, w: int, n: int, i: int, j: int) -> np.nda
         e = p[i:i + n, k] - p[j:j + n, k]
         out += e * e
     return out
+
+
+def reference_spacing(xyz: np.ndarray, labels: np.ndarray, num_labels: int) -> np.ndarray:
+    """(K,) float32 per compact label 0..K-1: the median 3D distance between 4-neighbour pixels of
+    that chart, or of the whole object where that is larger (0 for a chart without neighbours)."""
+    dist, lab = [], []
+    for a, b, pa, pb in ((labels[:, 1:], labels[:, :-1], xyz[:, 1:], xyz[:, :-1]),
+                         (labels[1:], labels[:-1], xyz[1:], xyz[:-1])):
+        same = (a == b) & (a >= 0)
+        dist.append(np.linalg.norm(pa[same] - pb[same], axis=-1))
+        lab.append(a[same])
+    dist, lab = np.concatenate(dist).astype(np.float32), np.concatenate(lab)
+    out = np.zeros(num_labels, np.float32)
+    if not len(dist):
+        return out
+    order = np.lexsort((dist, lab))
+    count = np.bincount(lab, minlength=num_labels)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    has = count > 0
+    lo, hi = start + (count - 1) // 2, start + count // 2  # the two middle ranks (equal when odd)
+    out[has] = 0.5 * (dist[order[lo[has]]] + dist[order[hi[has]]])
+    return np.maximum(out, np.float32(np.median(dist)))
+
+
+def _short_faces(xyz, labels, num_labels, faces_px, face_label, ratio):
+    """(F,) bool: the faces whose longest edge is at most `ratio` times their chart's spacing."""
+    limit = np.square(np.float32(ratio) * reference_spacing(xyz, labels, num_labels))[face_label]
+    p = xyz.reshape(-1, 3)
+    longest = np.zeros(len(faces_px), np.float32)
+    for k in range(3):
+        e = np.take(p, faces_px[:, k], axis=0) - np.take(p, faces_px[:, (k + 1) % 3], axis=0)
+        longest = np.maximum(longest, np.einsum("ij,ij->i", e, e))
+    return longest <= limit
 
 
 def _split_parts(xyz, labels, num_labels, faces_px, face_label):
@@ -151,13 +201,21 @@ def _compact_labels(labels: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: bool = False,
-                 crease_angle: float | None = None, max_faces: int | None = None) -> MeshParts:
+                 crease_angle: float | None = None, max_faces: int | None = None, smooth: int = 0,
+                 max_edge_ratio: float = DEFAULT_MAX_EDGE_RATIO) -> MeshParts:
     """A GeometryImage -> its textured mesh: one part per chart (or one merged part), UVs at pixel
     centres, the albedo bled into the background so that filtering never samples it, smooth
     vertex normals unless `normals` is False (hard edges split off beyond `crease_angle` degrees),
     chart seams zippered when `stitch` is True (mesh/stitch.py; the commands do both by default),
-    and at most `max_faces` faces when given (mesh/decimate.py)."""
-    parts, _ = triangulate_gim(gim.xyz, gim.mask, gim.chart)
+    and at most `max_faces` faces when given (mesh/decimate.py). `smooth` > 0 first smooths the
+    positions within each chart for that many iterations (mesh/smooth.py); `max_edge_ratio` is
+    the jump guard (triangulate_gim; 0 = off)."""
+    xyz = gim.xyz
+    if smooth > 0:
+        from gimdiff_cli.mesh.smooth import smooth_positions
+
+        xyz = smooth_positions(xyz, gim.mask, gim.chart, iterations=smooth)
+    parts, _ = triangulate_gim(xyz, gim.mask, gim.chart, max_edge_ratio=max_edge_ratio)
     mesh = MeshParts(parts=parts, texture=bleed_texture(gim.albedo, gim.mask))
     if stitch:
         from gimdiff_cli.mesh.stitch import stitch as zipper

@@ -4,7 +4,7 @@
       gimdiff_bundle.json        the index: format version, backend, components, settings
       pair/                      config.json + model.safetensors   (CollaborativeUNet: base, geometry, exchange)
       albedo_vae/                config.json + model.safetensors   (the base's SD VAE)
-      geometry_vae/              config.json + model.safetensors   (positions + mask)
+      geometry_vae/              config.json + model.safetensors   (positions + mask: a VAE or the patch codec)
       text_encoder/              config.json + model.safetensors   (CLIP text model)
       tokenizer/                 vocab.json, merges.txt, tokenizer_config.json
       scheduler/                 scheduler_config.json
@@ -71,11 +71,13 @@ class TorchBundle:
 
 
 def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> TorchBundle:
-    """Load a torch bundle from a local folder onto `device` in `dtype` (default float32)."""
+    """Load a torch bundle from a local folder onto `device` in `dtype` (default float32); the
+    geometry VAE is always float32 (positions)."""
     import torch
     from diffusers import AutoencoderKL
 
     from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.patch_codec import geometry_codec_from_config
     from gimdiff_cli.models.text import open_text_encoder
     from gimdiff_cli.models.weights import load_weights, read_config
 
@@ -95,10 +97,13 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
     load_weights(pair, comp["pair"])
     vaes = []
     for name in ("albedo_vae", "geometry_vae"):
-        vae = AutoencoderKL.from_config(read_config(comp[name]))
+        config = read_config(comp[name])
+        vae = geometry_codec_from_config(config) if name == "geometry_vae" else AutoencoderKL.from_config(config)
         load_weights(vae, comp[name])
         vae = vae.to(device=device)
-        if dtype != torch.float32:  # (diffusers warns on any .to(dtype), even a no-op one)
+        # (diffusers warns on any .to(dtype), even a no-op one.) The geometry decoder stays float32:
+        # bf16 rounds model-space positions by 1e-3 to 3e-3, up to a pixel spacing at 768 px.
+        if dtype != torch.float32 and name == "albedo_vae":
             vae = vae.to(dtype=dtype)
         vaes.append(vae.eval().requires_grad_(False))
     text = open_text_encoder(comp["text_encoder"], comp["tokenizer"], device=device, dtype=dtype)

@@ -109,9 +109,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, help="default sampler steps of the shipped model")
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
     ap.add_argument("--geometry-guidance", type=float, help="default guidance scale of its geometry stream")
+    ap.add_argument("--smooth", type=int, help="default within-chart smoothing iterations of generated GIMs")
     args = ap.parse_args(argv)
     defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),
-                                  ("geometry_guidance", args.geometry_guidance)) if v is not None}
+                                  ("geometry_guidance", args.geometry_guidance), ("smooth", args.smooth))
+                if v is not None}
     out = ship(args.trained, args.out, defaults=defaults)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")

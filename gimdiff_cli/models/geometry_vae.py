@@ -44,7 +44,10 @@ _UNMEASURED_SCALING = 1.0
 
 
 def vae_scale_factor(config: Any) -> int:
-    """Pixels per latent pixel of an AutoencoderKL config: 2 ** (number of blocks - 1), as diffusers."""
+    """Pixels per latent pixel of an AutoencoderKL config: 2 ** (number of blocks - 1), as diffusers;
+    of a patch codec's config (models/patch_codec.py): its patch size."""
+    if hasattr(config, "get") and config.get("patch_size"):
+        return int(config.get("patch_size"))
     blocks = config.get("block_out_channels") if hasattr(config, "get") else None
     if not blocks:
         keys = sorted(config) if hasattr(config, "keys") else type(config).__name__

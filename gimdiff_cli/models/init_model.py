@@ -51,9 +51,20 @@ def scheduler_warnings(config: dict) -> list[str]:
     return out
 
 
+GEOMETRY_ENCODINGS = ("vae", "patch")
+
+
 def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_channels: int = 4,
-               geometry_cross_attention: bool = False, seed: int = 0) -> tuple[Path, list[str]]:
-    """Build and save the bundle; returns (bundle path, warnings)."""
+               geometry_cross_attention: bool = False, seed: int = 0,
+               geometry_encoding: str = "vae") -> tuple[Path, list[str]]:
+    """Build and save the bundle; returns (bundle path, warnings).
+
+    geometry_encoding: "vae" (the paper's: a fresh geometry VAE shaped like the base's, trained by
+    a `vae` stage, latent_channels of them, the geometry UNet predicting what the base predicts) or
+    "patch" (models/patch_codec.py: lossless space-to-depth patches of the base VAE's factor,
+    latent_channels ignored, the geometry UNet predicting the clean sample)."""
+    if geometry_encoding not in GEOMETRY_ENCODINGS:
+        raise InputError(f"geometry encoding {geometry_encoding!r}: want one of {', '.join(GEOMETRY_ENCODINGS)}")
     import torch
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -61,6 +72,7 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     from gimdiff_cli.models.bundle import save_bundle
     from gimdiff_cli.models.geometry_vae import make_geometry_vae, vae_scale_factor
     from gimdiff_cli.models.pair import CollaborativeUNet
+    from gimdiff_cli.models.patch_codec import PatchGeometryCodec
     from gimdiff_cli.models.text import SENTENCE_KIND, SentenceText, text_kind
     from gimdiff_cli.models.weights import load_weights, read_config
 
@@ -79,18 +91,23 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
         for name in ("vocab.json", "merges.txt"):
             if not (sd_dir / "tokenizer" / name).is_file():
                 raise InputError(f"{sd_dir / 'tokenizer' / name}: missing")
+    factor = vae_scale_factor(albedo_vae.config)
     torch.manual_seed(seed)  # the fresh geometry branch and VAE are reproducible
+    if geometry_encoding == "patch":
+        geometry_vae = PatchGeometryCodec(in_channels=position_channels + 1, patch_size=factor)
+    else:
+        geometry_vae = make_geometry_vae(dict(albedo_vae.config), geometry_channels=position_channels,
+                                         latent_channels=latent_channels)
+    latent_channels = int(geometry_vae.config.latent_channels)
     pair = CollaborativeUNet.from_base(base, geometry_channels=latent_channels,
                                        geometry_cross_attention=geometry_cross_attention)
-    geometry_vae = make_geometry_vae(dict(albedo_vae.config), geometry_channels=position_channels,
-                                     latent_channels=latent_channels)
-    factor = vae_scale_factor(albedo_vae.config)
     sample = int(base.config.sample_size)
     settings = {
         "source": {"base": str(sd_dir)},
         "geometry": {"azimuth": "cossin", "position_channels": position_channels},
         "latents": {"albedo_channels": int(base.config.in_channels), "geometry_channels": latent_channels,
-                    "vae_scale_factor": factor},
+                    "vae_scale_factor": factor,
+                    **({"geometry_prediction": "sample"} if geometry_encoding == "patch" else {})},
         "defaults": {"resolution": sample * factor, "steps": 25, "guidance": 7.5, "guidance_rescale": 0.7,
                      "sampler": "dpmpp_2m"},
         "trained": False,

@@ -52,7 +52,7 @@ class TorchBackend:
 
         dev = pick_device(device)
         dt = pick_dtype(dtype, dev)
-        return cls(load_bundle(path, device=dev, dtype=dt), dev, dt)
+        return cls(load_bundle(path, device=dev, dtype=dt), dev, dt)  # (its geometry VAE stays float32)
 
     @torch.no_grad()
     def encode_text(self, prompts: list[str]) -> torch.Tensor:
@@ -63,7 +63,8 @@ class TorchBackend:
         # the ONNX backend, which has no torch to draw with.
         from gimdiff_cli.runtime.noise import initial_noise
 
-        return torch.from_numpy(initial_noise(shape, seed)).to(self.device, self.dtype)
+        # The sampler state stays float32 whatever the UNets run in: only their inputs are cast.
+        return torch.from_numpy(initial_noise(shape, seed)).to(self.device, torch.float32)
 
     def attach_style(self, ip_adapter: Path, style_image: Path, scale: float = 1.0,
                      image_encoder: Path | None = None) -> torch.Tensor:
@@ -83,14 +84,17 @@ class TorchBackend:
     @torch.no_grad()
     def pair(self, x: torch.Tensor, t: int, context) -> torch.Tensor:
         """context: text embeddings (B, L, D), or (text, image_embeds) with an IP-Adapter attached."""
-        a, g = x[:, : self.albedo_channels], x[:, self.albedo_channels:]
+        """x: the float32 sampler state; the UNets see it in the backend's dtype, and their
+        predictions come back as float32, so the sampler's arithmetic never rounds to bf16."""
+        xm = x.to(self.dtype)
+        a, g = xm[:, : self.albedo_channels], xm[:, self.albedo_channels:]
         timestep = torch.full((x.shape[0],), int(t), device=self.device, dtype=torch.long)
         if isinstance(context, tuple):
             text, image = context
             pa, pg = self.bundle.pair(a, g, timestep, text, added_cond_kwargs={"image_embeds": [image]})
         else:
             pa, pg = self.bundle.pair(a, g, timestep, context)
-        return torch.cat([pa, pg], dim=1)
+        return torch.cat([pa, pg], dim=1).float()
 
     @torch.no_grad()
     def decode(self, x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -99,7 +103,8 @@ class TorchBackend:
         for vae, latent in ((self.bundle.albedo_vae, a), (self.bundle.geometry_vae, g)):
             scale = float(vae.config.scaling_factor)
             shift = vae.config.get("shift_factor", None) or 0.0
-            image = vae.decode(latent / scale + shift).sample
+            dtype = next(vae.parameters(), latent).dtype  # the geometry VAE (or patch codec) is float32
+            image = vae.decode((latent.float() / scale + shift).to(dtype)).sample
             out.append(image.float().permute(0, 2, 3, 1).cpu().numpy())
         albedo = np.clip((out[0] + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
         return albedo, out[1].astype(np.float32)

@@ -10,12 +10,15 @@ A sampler runs a model `model(x, t) -> prediction` from noise to a clean state:
 
 from gimdiff_cli.sampling.guidance import guided, rescale_guidance
 from gimdiff_cli.sampling.samplers import SAMPLERS, denoise, gaussian_noise, sample_ddim, sample_dpmpp_2m
+from gimdiff_cli.sampling.streams import with_geometry_prediction
 from gimdiff_cli.sampling.schedule import (
     Schedule,
     betas_for,
     prediction_target,
     prediction_to_x0_eps,
     rescale_zero_terminal_snr,
+    sample_to_prediction,
+    sampling_schedule,
     timesteps,
 )
 
@@ -31,6 +34,9 @@ __all__ = [
     "rescale_guidance",
     "rescale_zero_terminal_snr",
     "sample_ddim",
+    "sample_to_prediction",
+    "sampling_schedule",
     "sample_dpmpp_2m",
     "timesteps",
+    "with_geometry_prediction",
 ]

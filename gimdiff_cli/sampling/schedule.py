@@ -13,6 +13,7 @@ Conventions (method notes, section 3):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -174,6 +175,32 @@ class Schedule:
         return timesteps(num_steps, self.num_train_timesteps, self.timestep_spacing, self.steps_offset)
 
 
+def sampling_schedule(config: Mapping[str, Any]) -> tuple[Schedule, list[str]]:
+    """The schedule `gimdiff generate` samples with, from a base's scheduler config, and what it
+    changed from the config's own reading (`Schedule.from_config`), in words:
+
+    - **It ends on the clean prediction** (final alpha_bar 1). A DDIM-family config with
+      `set_alpha_to_one: false` (SD 2.1 ships it) ends at alpha_bar[0] instead, leaving noise of
+      sigma = sqrt(1 - alpha_bar[0]) (about 0.03) in the result: invisible in an SD image latent,
+      but a position error of up to a pixel spacing in a geometry image.
+    - **Zero-SNR v-prediction bases sample with trailing spacing** from T - 1, whatever the
+      config's `timestep_spacing` (SD 2.1's own config says "leading" with steps_offset 1, which
+      starts 25 steps at t = 961): a zero terminal SNR exists so that sampling starts from pure
+      noise (Lin et al. 2024, section 3.3, use trailing spacing for it).
+    """
+    schedule = Schedule.from_config(config)
+    changed = []
+    if schedule.final_alpha_cumprod != 1.0:
+        changed.append(f"the last step goes to the clean prediction, not to alpha_bar[0] = "
+                       f"{schedule.alphas_cumprod[0]:.4f} (sigma {(1 - schedule.alphas_cumprod[0]) ** 0.5:.3f} of noise left)")
+    spacing, offset = schedule.timestep_spacing, schedule.steps_offset
+    if schedule.is_zero_snr and schedule.prediction_type == "v_prediction" and (spacing, offset) != ("trailing", 0):
+        changed.append(f"timesteps are spaced 'trailing' from t = {schedule.num_train_timesteps - 1} (zero SNR), "
+                       f"not {spacing!r} with steps_offset {offset}")
+        spacing, offset = "trailing", 0
+    return dataclasses.replace(schedule, final_alpha_cumprod=1.0, timestep_spacing=spacing, steps_offset=offset), changed
+
+
 def prediction_to_x0_eps(pred: Any, x: Any, alpha: float, sigma: float,
                          prediction_type: str) -> tuple[Any, Any]:
     """(x0, eps) from a network prediction at a VP noise level (alpha, sigma), alpha^2 + sigma^2 = 1.
@@ -190,6 +217,17 @@ def prediction_to_x0_eps(pred: Any, x: Any, alpha: float, sigma: float,
                              "use a v_prediction model, or a spacing that skips the last timestep")
         return (x - sigma * pred) / alpha, pred
     raise ValueError(f"prediction_type {prediction_type!r} is not supported, want one of {PREDICTION_TYPES}")
+
+
+def sample_to_prediction(x0: Any, x: Any, alpha: float, sigma: float, prediction_type: str) -> Any:
+    """A clean-sample (x0) prediction of x at the level (alpha, sigma) rewritten as `prediction_type`:
+    eps = (x - alpha x0) / sigma, and v = alpha eps - sigma x0 = (alpha x - x0) / sigma. Exact, so
+    `prediction_to_x0_eps` of the result gives x0 back. Undefined at sigma = 0 (alpha_bar = 1),
+    which no sampling timestep reaches (alpha_bar[0] < 1)."""
+    if sigma <= 0.0:
+        raise ValueError("a clean-sample prediction has no v or epsilon form at sigma = 0 (alpha_bar = 1)")
+    eps = (x - alpha * x0) / sigma
+    return prediction_target(x0, eps, alpha, sigma, prediction_type)
 
 
 def prediction_target(x0: Any, eps: Any, alpha: float, sigma: float, prediction_type: str) -> Any:

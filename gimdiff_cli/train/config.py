@@ -56,6 +56,13 @@ class BaseModelConfig:
     # Only for an SD folder: keep text cross-attention in the geometry branch. The paper removes it
     # (text reaches geometry through the base), so off.
     geometry_cross_attention: bool = False
+    # Only for an SD folder: "vae" (the paper's geometry VAE, trained by a `vae` stage) or "patch"
+    # (lossless pixel patches, nothing to train; the default model's, docs/default-model.md).
+    geometry_encoding: str = "vae"
+
+    def __post_init__(self):
+        if self.geometry_encoding not in ("vae", "patch"):
+            raise ValueError(f"geometry_encoding: want 'vae' or 'patch', got {self.geometry_encoding!r}")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,9 @@ from pathlib import Path
 from gimdiff_cli.models.default import ASSETS
 
 RESOLUTION = 64  # GIM size: 16 x 16 latents at VAE factor 4, a few thousand triangles an object
+# Charts a whole latent cell (the factor, 4 px) apart, not convert's 2 px: the diffusion model fused
+# neighbouring charts that lay half a cell apart (issue 14).
+CHART_GAP = 4
 # The base: three UNet levels (16, 8, 4 latent pixels), cross-attention in the first two and the
 # middle, 32 channels a head; a 3-level VAE (factor 4). About 3.4 M parameters a UNet, so the
 # pair, both VAEs and the encoder ship in under 60 MB (float16 weights).
@@ -39,7 +42,7 @@ def make_default_data(out: str | Path, per_category: int = 150, workers: int = 2
     paths = write_dataset(plan("all", per_category), out / "synth", seed=seed)
     captions = paths[-1]
     summary = run_batch(out / "synth", out / "gims", resolution=RESOLUTION, workers=workers, captions=captions,
-                        progress=progress)
+                        progress=progress, gap=CHART_GAP)
     bad = [r for r in summary.rows if r["status"] == "error"]
     if bad:
         raise RuntimeError(f"{len(bad)} synth objects did not convert, e.g. {bad[0]['source']}: {bad[0].get('reason')}")

@@ -140,7 +140,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
         ckpt.remove_temporaries(run_dir)
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     bundle = stages.start_bundle(Path(cfg.base.path), run_dir, dist.main, dist.barrier,
-                                 cfg.base.geometry_cross_attention, cfg.seed)
+                                 cfg.base.geometry_cross_attention, cfg.seed, cfg.base.geometry_encoding)
     models = stages.open_models(bundle, dist.device)
     kinds = [s.kind for s in cfg.stages]
     stage_i, stage_step, state = 0, 0, None
@@ -183,7 +183,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
                emit, start: int, state: dict | None) -> None:
     stage = cfg.stages[i]
     micro = micro_batch_size(stage.batch_size, dist.world, stage.grad_accum, f"stages.{i}")
-    factor = 2 ** (len(models.geometry_vae.config.block_out_channels) - 1)
+    factor = stages.vae_scale_factor(models.geometry_vae.config)
     if stage.resolution % factor:
         raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
     objective = stages.objective(stage.kind, models)

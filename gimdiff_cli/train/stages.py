@@ -4,7 +4,7 @@
 |--------|----------------------------------------|---------------------------------|------|
 | `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
 | `albedo_vae` | `albedo_vae`                     | everything else                 | `albedo_vae_loss` on the albedo atlas (bases made from scratch only) |
-| `pair` | `pair.geometry`, `pair.communication`  | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed |
+| `pair` | `pair.geometry`, `pair.communication`  | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed; an x0-predicting geometry branch (patch codec) has MSE to x0 weighted by `sample_loss_weight` |
 | `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
 
 Each stage is an `nn.Module` objective (what DDP wraps) whose `forward(**inputs)` returns
@@ -26,7 +26,7 @@ from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim.coords import model_channels
 from gimdiff_cli.models.albedo_vae import albedo_vae_loss
 from gimdiff_cli.models.geometry_vae import geometry_vae_loss, vae_scale_factor
-from gimdiff_cli.sampling.schedule import Schedule, prediction_target
+from gimdiff_cli.sampling.schedule import PREDICTION_TYPES, Schedule, prediction_target
 
 TRAINED = {"vae": ("geometry_vae",), "albedo_vae": ("albedo_vae",), "pair": ("pair.geometry", "pair.communication"),
            "base": ("pair.base",)}
@@ -49,6 +49,11 @@ class Models:
     scheduler_config: dict
     bundle: Path
     azimuth: str
+
+    @property
+    def geometry_prediction(self) -> str:
+        """What the geometry branch predicts: the schedule's type, or "sample" (x0: patch codecs)."""
+        return self.index.get("latents", {}).get("geometry_prediction", self.schedule.prediction_type)
 
     def module(self, name: str) -> nn.Module:
         """A trained module by its checkpoint prefix (TRAINED)."""
@@ -73,6 +78,10 @@ def open_models(bundle: Path, device: torch.device) -> Models:
     b = load_bundle(bundle, device=str(device))
     azimuth = b.index.get("geometry", {}).get("azimuth", "cossin")
     want = len(model_channels(azimuth)) + 1
+    prediction = b.index.get("latents", {}).get("geometry_prediction")
+    if prediction not in (None, "sample", *PREDICTION_TYPES):
+        raise InputError(f"{bundle}: latents.geometry_prediction {prediction!r}: want 'sample', "
+                         f"{', '.join(map(repr, PREDICTION_TYPES))} or none")
     if b.geometry_vae.config.in_channels != want:
         raise InputError(f"{bundle}: the geometry VAE takes {b.geometry_vae.config.in_channels} channels, the "
                          f"{azimuth!r} encoding plus the mask gives {want}")
@@ -140,15 +149,21 @@ class AlbedoVAEObjective(nn.Module):
 
 
 class PairObjective(nn.Module):
-    """The method's loss: MSE to the v (or epsilon) target on both streams, summed."""
+    """The method's loss: MSE to the v (or epsilon) target on both streams, summed. weight_g:
+    (B,) per-sample weights of the geometry term (x0-predicting branches, `sample_loss_weight`),
+    or None for a plain mean."""
 
     def __init__(self, pair: nn.Module):
         super().__init__()
         self.pair = pair
 
-    def forward(self, xa, xg, t, ctx, target_a, target_g):
+    def forward(self, xa, xg, t, ctx, target_a, target_g, weight_g=None):
         pa, pg = self.pair(xa, xg, t, ctx)
-        la, lg = F.mse_loss(pa.float(), target_a), F.mse_loss(pg.float(), target_g)
+        la = F.mse_loss(pa.float(), target_a)
+        if weight_g is None:
+            lg = F.mse_loss(pg.float(), target_g)
+        else:
+            lg = ((pg.float() - target_g).square().mean(dim=(1, 2, 3)) * weight_g).mean()
         return la + lg, {"albedo": la.detach(), "geometry": lg.detach()}
 
 
@@ -170,6 +185,9 @@ def objective(kind: str, models: Models) -> nn.Module:
     for prefix in TRAINED[kind]:
         models.module(prefix).requires_grad_(True).train()
     if kind == "vae":
+        if not list(models.geometry_vae.parameters()):
+            raise InputError(f"{models.bundle}: a `vae` stage trains the geometry VAE, but this bundle's geometry "
+                             "encoding (patch) has nothing to train: remove the stage")
         return VAEObjective(models.geometry_vae)
     if kind == "albedo_vae":
         return AlbedoVAEObjective(models.albedo_vae)
@@ -211,11 +229,27 @@ def encode(vae: nn.Module, posterior: tuple[torch.Tensor, torch.Tensor], eps: to
     return (mean + std * eps - shift) * float(vae.config.scaling_factor)
 
 
-def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor):
+# x0-predicting branches: the loss on x0 is weighted by min(1 / sigma^2, cap). 1 / sigma^2 turns it
+# into the v-prediction loss of the same network (|v - v'|^2 = |x0 - x0'|^2 / sigma^2), the weighting
+# Li and He 2025 keep for x-prediction; clamped at low noise, where it would grow without bound and
+# spend the network on fine corrections (min-SNR, Hang et al. 2023). At pure noise it is 1.
+SAMPLE_LOSS_CAP = 5.0
+
+
+def sample_loss_weight(models: Models, t: torch.Tensor) -> torch.Tensor:
+    """(B,) float32 min(1 / sigma_t^2, SAMPLE_LOSS_CAP) for the training timesteps t."""
+    abar = torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64, device=t.device)[t]
+    return (1.0 / (1.0 - abar).clamp_min(1e-12)).clamp_max(SAMPLE_LOSS_CAP).float()
+
+
+def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, prediction: str | None = None):
+    """x_t = alpha z + sigma noise and the target of `prediction` (default: the schedule's)."""
     abar = torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64, device=z.device)[t]
     alpha = abar.sqrt().float().view(-1, 1, 1, 1)
     sigma = (1.0 - abar).sqrt().float().view(-1, 1, 1, 1)
-    return alpha * z + sigma * noise, prediction_target(z, noise, alpha, sigma, models.schedule.prediction_type)
+    prediction = prediction or models.schedule.prediction_type
+    target = z if prediction == "sample" else prediction_target(z, noise, alpha, sigma, prediction)
+    return alpha * z + sigma * noise, target
 
 
 @torch.no_grad()
@@ -250,8 +284,11 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
     lg = latent_shape(models.geometry_vae, res)
     eps_a, eps_g, noise_a, noise_g = _noise(seeds, [la, lg, la, lg], device)
     xa, target_a = _noised(models, latents("albedo_vae", eps_a), noise_a, t)
-    xg, target_g = _noised(models, latents("geometry_vae", eps_g), noise_g, t)
-    return {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
+    xg, target_g = _noised(models, latents("geometry_vae", eps_g), noise_g, t, models.geometry_prediction)
+    out = {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
+    if models.geometry_prediction == "sample":
+        out["weight_g"] = sample_loss_weight(models, t)
+    return out
 
 
 # -- after a VAE stage -----------------------------------------------------------------------
@@ -297,7 +334,7 @@ def set_latent_scale(vae: nn.Module, stats: torch.Tensor) -> tuple[float, float]
 
 
 def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cross_attention: bool = False,
-                 seed: int = 0) -> Path:
+                 seed: int = 0, geometry_encoding: str = "vae") -> Path:
     """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
     init-model (rank 0 builds it, the others wait at `barrier`)."""
     from gimdiff_cli.models.bundle import INDEX
@@ -311,7 +348,8 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
     if is_main and not (out / INDEX).is_file():
         from gimdiff_cli.models.init_model import init_model
 
-        init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed)
+        init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed,
+                   geometry_encoding=geometry_encoding)
     barrier()
     return out
 

@@ -1,0 +1,175 @@
+"""The lossless patch geometry encoding (models/patch_codec.py), its x0-predicting geometry
+stream (sampling/streams.py) and its training loss (train/stages.py), on tiny bundles."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("diffusers")
+
+from conftest import grid_gim  # noqa: E402
+from tiny_sd import write_tiny_sd  # noqa: E402
+from gimdiff_cli.errors import InputError  # noqa: E402
+from gimdiff_cli.gim import to_model_space  # noqa: E402
+from gimdiff_cli.models.patch_codec import PatchGeometryCodec, pad_positions  # noqa: E402
+from gimdiff_cli.sampling import (Schedule, prediction_to_x0_eps, sample_ddim, sample_dpmpp_2m,  # noqa: E402
+                                  sample_to_prediction, with_geometry_prediction)
+
+
+def model_space_input(gim, azimuth="cossin") -> torch.Tensor:
+    """A GIM -> the (1, C + 1, H, W) input the data pipeline makes (mask as +-1 last)."""
+    pos = to_model_space(gim.xyz, azimuth)
+    pos[~gim.mask] = 0.0
+    x = np.concatenate([pos, np.where(gim.mask, 1.0, -1.0)[..., None]], -1).astype(np.float32)
+    return torch.from_numpy(x).permute(2, 0, 1)[None]
+
+
+@pytest.fixture(scope="module")
+def patch_bundle(tmp_path_factory):
+    from gimdiff_cli.models.init_model import init_model
+
+    root = tmp_path_factory.mktemp("patch")
+    path, _ = init_model(write_tiny_sd(root / "sd", "sd21"), root / "bundle", geometry_encoding="patch")
+    return path
+
+
+def test_round_trip_is_exact_inside_the_mask_and_keeps_the_mask():
+    gim = grid_gim(32, 40, chart_cols=3, gap=2)
+    x = model_space_input(gim)
+    codec = PatchGeometryCodec(in_channels=5, patch_size=4)
+    posterior = codec.encode(x).latent_dist
+    assert tuple(posterior.mean.shape) == (1, 80, 8, 10) and float(posterior.std.abs().max()) == 0.0
+    y = codec.decode(posterior.mean).sample
+    inside = x[:, -1:] > 0
+    assert torch.equal(y[:, -1], x[:, -1])
+    assert torch.equal(torch.where(inside, y[:, :-1], 0), x[:, :-1])
+
+
+def test_latent_cells_are_pixel_aligned_patches():
+    x = torch.randn(1, 5, 8, 8)
+    x[:, -1] = 1.0
+    z = PatchGeometryCodec(patch_size=4, pad=0).encode(x).latent_dist.mean
+    # channel c of pixel (i, j) of patch (a, b) sits at latent channel c * 16 + i * 4 + j of cell (a, b)
+    for c, i, j, a, b in [(0, 0, 0, 0, 0), (2, 1, 3, 1, 0), (4, 3, 2, 1, 1)]:
+        assert z[0, c * 16 + i * 4 + j, a, b] == x[0, c, 4 * a + i, 4 * b + j]
+
+
+def test_padding_extends_charts_outward_and_never_changes_them():
+    gim = grid_gim(16, 24, chart_cols=2, gap=6)
+    x = model_space_input(gim)
+    inside = (x[:, -1:] > 0).float()
+    padded = pad_positions(x[:, :-1], inside, rings=2)
+    assert torch.equal(padded * inside, x[:, :-1] * inside)
+    cols = torch.arange(24)
+    gap = (cols >= 9) & (cols < 15)  # chart 0 is columns 0..8, chart 1 columns 15..23
+    near = torch.zeros(24, dtype=torch.bool)
+    near[[9, 10, 13, 14]] = True
+    assert (padded[0, :, :, near].abs().sum(0) > 0).all(), "two rings on each side are filled"
+    assert (padded[0, :, :, gap & ~near] == 0).all(), "beyond the rings: zero"
+    # the first ring continues the chart: it is the mean of its valid neighbours (here the
+    # last column's values, up to the vertical 3-tap average)
+    assert torch.allclose(padded[0, :, 4:-4, 9], x[0, :-1, 4:-4, 8], atol=0.05)
+
+
+def test_codec_rejects_bad_shapes():
+    codec = PatchGeometryCodec()
+    with pytest.raises(ValueError, match="multiples of 4"):
+        codec.encode(torch.zeros(1, 5, 10, 12))
+    with pytest.raises(ValueError, match="want \\(B, 80"):
+        codec.decode(torch.zeros(1, 4, 4, 4))
+
+
+def test_init_model_patch_bundle_saves_loads_and_names_its_prediction(patch_bundle):
+    from gimdiff_cli.models.bundle import load_bundle
+
+    index = json.loads((patch_bundle / "gimdiff_bundle.json").read_text())
+    factor = index["latents"]["vae_scale_factor"]
+    assert index["latents"]["geometry_prediction"] == "sample"
+    assert index["latents"]["geometry_channels"] == 5 * factor**2
+    b = load_bundle(patch_bundle)
+    assert isinstance(b.geometry_vae, PatchGeometryCodec) and b.geometry_vae.config.patch_size == factor
+    assert b.pair.geometry.conv_in.in_channels == 5 * factor**2
+    assert b.pair.geometry.conv_out.out_channels == 5 * factor**2
+
+
+def test_sample_prediction_rewrites_exactly_into_v_and_epsilon():
+    rng = np.random.default_rng(0)
+    x0, x = rng.standard_normal((2, 3, 4, 4)), rng.standard_normal((2, 3, 4, 4))
+    for abar in (0.0, 0.3, 0.999):
+        alpha, sigma = abar**0.5, (1 - abar) ** 0.5
+        for kind in ("v_prediction", "epsilon"):
+            if kind == "epsilon" and alpha == 0:
+                continue  # epsilon has no x0 at zero SNR, by definition
+            pred = sample_to_prediction(x0, x, alpha, sigma, kind)
+            back, eps = prediction_to_x0_eps(pred, x, alpha, sigma, kind)
+            assert np.allclose(back, x0) and np.allclose(alpha * x0 + sigma * eps, x)
+    with pytest.raises(ValueError, match="sigma = 0"):
+        sample_to_prediction(x0, x, 1.0, 0.0, "v_prediction")
+
+
+@pytest.mark.parametrize("sampler", [sample_ddim, sample_dpmpp_2m])
+def test_an_x0_stream_that_knows_the_answer_ends_on_it(sampler):
+    """A geometry stream that always predicts the same clean sample must end there under every
+    sampler, while the other stream's v predictions pass through untouched."""
+    schedule = Schedule.from_config({"rescale_betas_zero_snr": True, "prediction_type": "v_prediction",
+                                     "timestep_spacing": "trailing"})
+    rng = np.random.default_rng(1)
+    target = rng.standard_normal((1, 6, 4, 4))
+    seen = []
+
+    def pair(x, t, context):
+        seen.append(t)
+        v_albedo = np.zeros_like(x[:, :2])  # v = 0: x0 = alpha x, a valid prediction to pass through
+        return np.concatenate([v_albedo, np.repeat(target, x.shape[0], 0)], axis=1)
+
+    model = with_geometry_prediction(pair, schedule, split=2, geometry_prediction="sample")
+    x = rng.standard_normal((1, 8, 4, 4))
+    out = sampler(lambda x_, t: model(x_, t, None), x, schedule, schedule.sampling_timesteps(10))
+    assert np.allclose(out[:, 2:], target, atol=1e-6)
+    assert len(seen) == 10
+    assert with_geometry_prediction(pair, schedule, 2, None) is pair
+    assert with_geometry_prediction(pair, schedule, 2, "v_prediction") is pair
+    with pytest.raises(ValueError, match="geometry prediction"):
+        with_geometry_prediction(pair, schedule, 2, "flow")
+
+
+def test_pair_training_on_patches_targets_x0_with_clamped_weights(patch_bundle):
+    from gimdiff_cli.train import stages
+
+    models = stages.open_models(patch_bundle, torch.device("cpu"))
+    assert models.geometry_prediction == "sample"
+    t = torch.tensor([models.schedule.num_train_timesteps - 1, 500, 0])
+    w = stages.sample_loss_weight(models, t)
+    assert w[0] == pytest.approx(1.0) and w[2] == pytest.approx(stages.SAMPLE_LOSS_CAP)
+    assert 1.0 < w[1] <= stages.SAMPLE_LOSS_CAP
+    gim = grid_gim(16, 16, chart_cols=2, gap=2)
+    geometry = model_space_input(gim)
+    batch = {"geometry": geometry.repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
+             "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
+    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
+    z = models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
+    assert torch.equal(inputs["target_g"], z)  # x0 itself (scale 1, shift 0)
+    assert torch.equal(inputs["weight_g"], w)
+    loss, parts = stages.objective("pair", models)(**inputs)
+    assert torch.isfinite(loss) and parts["geometry"] > 0
+    with pytest.raises(InputError, match="nothing to train"):
+        stages.objective("vae", models)
+
+
+def test_a_patch_bundle_exports_to_onnx_and_generates_the_same(patch_bundle, tmp_path):
+    from exporters.onnx import export_onnx
+    from gimdiff_cli.generate import GenerateRequest, generate
+    from gimdiff_cli.runtime import open_backend
+
+    export_onnx(patch_bundle, tmp_path / "onnx")
+    t, o = open_backend(patch_bundle), open_backend(tmp_path / "onnx")
+    assert o.settings["latents"]["geometry_prediction"] == "sample"
+    req = GenerateRequest(prompt="a red mushroom", seed=2, steps=3, resolution=16)
+    a, b = generate(t, req).gims[0], generate(o, req).gims[0]
+    assert (a.mask != b.mask).mean() < 0.01
+    both = a.mask & b.mask
+    assert both.any() and np.abs(a.xyz[both] - b.xyz[both]).max() < 1e-3
