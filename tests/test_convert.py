@@ -74,6 +74,9 @@ def test_self_overlapping_island_is_unwrapped_again(tmp_path):
     assert res.report["hand_uv_fraction"] == 0.0, "the whole strip now has xatlas UVs"
     q = conversion_quality(tmp_path / "helix.glb", res.gim, samples=20000)
     assert q["chamfer_pct"] < 0.2, q
+    # --min-manual-uv is judged on the UVs the GIM uses: all hand-made before, none after re-unwrapping
+    with pytest.raises(Rejected, match="once 1 self-overlapping charts were unwrapped again"):
+        convert_mesh(tmp_path / "helix.glb", resolution=128, min_manual_uv=0.5)
 
 
 def test_mesh_without_uvs_goes_through_xatlas_and_the_filter(tmp_path):

@@ -78,6 +78,10 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
         reunwrapped += int(len(overlapping))
         charts = build_charts(mesh, unwrap=unwrap)
         packing, tri_px, raster = _layout_and_raster(charts, resolution, gap)
+    if reunwrapped and charts.hand_area_fraction < min_manual_uv:  # judged on the UVs the GIM really uses
+        raise Rejected(f"{path}: {charts.hand_area_fraction:.1%} of the surface has hand-made UVs once "
+                       f"{reunwrapped} self-overlapping charts were unwrapped again, below --min-manual-uv "
+                       f"{min_manual_uv:.0%}")
     if (raster.coverage > 1).any():
         raise InputError(f"{path}: UV layout is not injective even after re-unwrapping "
                          f"({int((raster.coverage > 1).sum())} pixels covered twice)")
