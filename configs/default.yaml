@@ -1,7 +1,7 @@
 # The embedded default model (docs/default-model.md): the paper's recipe in miniature, on a CPU.
 #
 #   python -m gimdiff_cli.train.default_data runs/default      # synth -> convert (64 px) -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (about 1 h 45 min, 2 cores)
+#   gimdiff train configs/default.yaml -o runs/default/run     # the three stages below (about 1 h 35 min, 2 cores)
 #   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
 #
 # Relative paths are taken from the working directory (run from the repository root).
@@ -24,7 +24,6 @@ stages:
   - {kind: base,       resolution: 64, batch_size: 32, steps: 2500, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
   # The method: frozen base, geometry branch + exchange layers, loss on both streams.
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 6000, lr: 5.0e-4, warmup: 200, lr_schedule: cosine}
-  - {kind: pair,       resolution: 64, batch_size: 32, steps: 4000, lr: 2.0e-4, warmup: 50, lr_schedule: cosine}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}

@@ -341,14 +341,17 @@ def test_texture_coordinates_have_their_origin_at_the_bottom_left():
     assert (inner[:, : w // 8, 1] > 100).all() and (inner[:, -w // 3:, 1] == 0).all()
 
 
-def test_a_mesh_files_vertex_colours_show_through_soup_from_source(tmp_path):
-    from gimdiff_cli.convert.load import load_mesh
+@pytest.mark.parametrize("suffix", [".ply", ".glb"])
+def test_a_mesh_files_vertex_colours_show_through_soup_from_source(tmp_path, suffix):
+    from gimdiff_cli.convert.load import linear_to_srgb, load_mesh
 
-    colour = np.array([30, 140, 220])
+    stored = np.array([30, 140, 220])
     b = trimesh.creation.box()
-    b.visual.face_colors = [*colour, 255]
-    b.export(tmp_path / "c.glb")
-    s = soup_from_source(load_mesh(tmp_path / "c.glb"))
+    b.visual.face_colors = [*stored, 255]
+    b.export(tmp_path / f"c{suffix}")
+    # PLY's colour bytes are sRGB; glTF's COLOR_0 is linear (trimesh writes the bytes as they are)
+    colour = stored if suffix == ".ply" else np.round(linear_to_srgb(stored / 255.0) * 255)
+    s = soup_from_source(load_mesh(tmp_path / f"c{suffix}"))
     assert s.normals is None
     image = render(s, 48)
     mask = fg(image)

@@ -1,4 +1,5 @@
-"""Read any mesh trimesh reads into one flat, normalised triangle soup with its materials.
+"""Read any mesh (glTF through convert/gltf.py, the rest through trimesh) into one flat,
+normalised triangle soup with its materials.
 
 The scene graph's transforms are applied (instanced meshes appear once per node; a node with a
 negative determinant has its winding reversed, as glTF prescribes, so faces stay front-facing),
@@ -40,7 +41,7 @@ class SourceMesh:
 
     corners: (F, 3, 3) float64 positions; uv: (F, 3, 2) float64 texture coordinates (v up, as
     trimesh gives them; NaN for faces without any); material: (F,) int32 into `materials`;
-    colors: (F, 3, 3) uint8 sRGB vertex colours or None; center, scale: the normalisation
+    colors: (F, 3, 3) float32 linear RGB 0..1 vertex colours or None (1 for faces without); center, scale: the normalisation
     (unit box = (source - center) * scale); warnings: problems worth telling the user.
     """
 
@@ -58,19 +59,69 @@ class SourceMesh:
         return len(self.corners)
 
 
-def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh:
-    """Read `path` (GLB/glTF, OBJ + MTL, PLY, STL, OFF, ...); InputError names the file and the problem."""
-    import trimesh
+@dataclass(frozen=True, eq=False)
+class Part:
+    """One primitive placed in the scene, before normalisation: corners (F, 3, 3) float64 in the
+    file's units after its node's transform (winding already reversed under a mirroring one);
+    uv (F, 3, 2) float64 (v up; NaN without UVs); colors (F, 3, 3) float64 linear RGB 0..1 or
+    None; material: index into the materials list it comes with."""
 
+    corners: np.ndarray
+    uv: np.ndarray
+    colors: np.ndarray | None
+    material: int
+
+
+def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh:
+    """Read `path` (GLB/glTF, OBJ + MTL, PLY, STL, OFF, ...); InputError names the file and the problem.
+
+    glTF goes through gimdiff's own reader (convert/gltf.py: Draco, quantised and sparse
+    accessors, texCoord, texture transforms, COLOR_0); everything else through trimesh."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
-    warnings = _missing_textures(path)
+    if path.suffix.lower() in (".glb", ".gltf"):
+        from gimdiff_cli.convert.gltf import read_gltf
+
+        parts, materials, warnings = read_gltf(path)
+    else:
+        warnings = _missing_textures(path)
+        parts, materials = _read_trimesh(path)
+    parts = [p for p in parts if len(p.corners)]
+    if not parts:
+        raise InputError(f"{path}: holds no triangle faces")
+    corners = np.concatenate([p.corners for p in parts])
+    if len(corners) > max_faces:
+        raise InputError(f"{path}: {len(corners):,} faces is over the limit of {max_faces:,}")
+    if not np.isfinite(corners).all():
+        bad = int((~np.isfinite(corners).all(axis=(1, 2))).sum())
+        raise InputError(f"{path}: {bad:,} faces have non-finite (NaN or infinite) vertex positions")
+    flat, center, scale = normalize_to_unit_box(corners.reshape(-1, 3))
+    colors = None
+    if any(p.colors is not None for p in parts):  # parts without colours are white
+        colors = np.concatenate([p.colors if p.colors is not None else np.ones((len(p.corners), 3, 3))
+                                 for p in parts]).astype(np.float32)
+    return SourceMesh(
+        corners=flat.astype(np.float64).reshape(-1, 3, 3),
+        uv=np.concatenate([p.uv for p in parts]),
+        material=np.concatenate([np.full(len(p.corners), p.material, np.int32) for p in parts]),
+        materials=materials,
+        colors=colors,
+        center=center,
+        scale=scale,
+        warnings=warnings,
+    )
+
+
+def _read_trimesh(path: Path) -> tuple[list[Part], list[Material]]:
+    """Any format trimesh reads -> placed parts and their materials."""
+    import trimesh
+
     try:
         scene = trimesh.load(path, force="scene", process=False)
     except Exception as e:  # trimesh raises many types for a bad file; the message says which
         raise InputError(f"{path}: cannot read as a mesh ({type(e).__name__}: {e})") from None
-    corners, uvs, mats, colors, materials = [], [], [], [], []
+    parts, materials = [], []
     material_ids: dict[int, int] = {}
     for node in scene.graph.nodes_geometry:
         transform, geom_name = scene.graph[node]
@@ -81,43 +132,19 @@ def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh
         if np.linalg.det(transform[:3, :3]) < 0:
             faces = faces[:, ::-1]
         v = np.asarray(geom.vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
-        corners.append(v[faces])
         visual = geom.visual
         uv = getattr(visual, "uv", None) if getattr(visual, "kind", None) == "texture" else None
         if uv is not None and len(uv) == len(v):
-            uvs.append(np.asarray(uv, dtype=np.float64)[faces])
+            uv = np.asarray(uv, dtype=np.float64)[faces]
         else:
-            uvs.append(np.full((len(faces), 3, 2), np.nan))
+            uv = np.full((len(faces), 3, 2), np.nan)
         mat = getattr(visual, "material", None)
         key = id(mat)
         if key not in material_ids:
             material_ids[key] = len(materials)
             materials.append(_material(mat, f"material_{len(materials)}"))
-        mats.append(np.full(len(faces), material_ids[key], np.int32))
-        colors.append(_vertex_colors(visual, faces))
-    if not corners:
-        raise InputError(f"{path}: holds no triangle faces")
-    corners = np.concatenate(corners)
-    if len(corners) > max_faces:
-        raise InputError(f"{path}: {len(corners):,} faces is over the limit of {max_faces:,}")
-    if not np.isfinite(corners).all():
-        bad = int((~np.isfinite(corners).all(axis=(1, 2))).sum())
-        raise InputError(f"{path}: {bad:,} faces have non-finite (NaN or infinite) vertex positions")
-    flat, center, scale = normalize_to_unit_box(corners.reshape(-1, 3))
-    has_colors = any(c is not None for c in colors)
-    if has_colors:
-        colors = np.concatenate([c if c is not None else np.full((len(u), 3, 3), 255, np.uint8)
-                                 for c, u in zip(colors, uvs)])
-    return SourceMesh(
-        corners=flat.astype(np.float64).reshape(-1, 3, 3),
-        uv=np.concatenate(uvs),
-        material=np.concatenate(mats),
-        materials=materials,
-        colors=colors if has_colors else None,
-        center=center,
-        scale=scale,
-        warnings=warnings,
-    )
+        parts.append(Part(corners=v[faces], uv=uv, colors=_vertex_colors(visual, faces), material=material_ids[key]))
+    return parts, materials
 
 
 def _material(mat, name: str) -> Material:
@@ -144,12 +171,16 @@ def _material(mat, name: str) -> Material:
 
 
 def _vertex_colors(visual, faces: np.ndarray) -> np.ndarray | None:
+    """trimesh's vertex or face colours (uint8 sRGB, as PLY and OBJ hold them) -> (F, 3, 3)
+    float64 linear RGB, or None."""
     kind = getattr(visual, "kind", None)
     if kind == "vertex":
-        return np.asarray(visual.vertex_colors, dtype=np.uint8)[faces][..., :3]
-    if kind == "face":
-        return np.repeat(np.asarray(visual.face_colors, dtype=np.uint8)[:, None, :3], 3, axis=1)
-    return None
+        rgb = np.asarray(visual.vertex_colors, dtype=np.uint8)[faces][..., :3]
+    elif kind == "face":
+        rgb = np.repeat(np.asarray(visual.face_colors, dtype=np.uint8)[:, None, :3], 3, axis=1)
+    else:
+        return None
+    return srgb_to_linear(rgb / 255.0)
 
 
 def _missing_textures(path: Path) -> list[str]:
