@@ -2,7 +2,7 @@
 
     python benchmarks/shape_quality.py [--model BUNDLE] [--per-category 12] [--categories chair,table]
         [--points 2048] [--work DIR] [--json OUT.json] [--grid OUT.png] [--no-roundtrip]
-        [--steps N] [--guidance G] [--geometry-guidance G] [--chart-gap 2] [--extract key=value ...]
+        [--steps N] [--guidance G] [--geometry-guidance G] [--chart-gap 2] [--validation] [--extract key=value ...]
 
 Three sets of objects per category, n of each (--per-category):
 - **references**: fresh `gimdiff synth` objects, seed REF_SEED. Synth draws object k of category c
@@ -29,6 +29,10 @@ feeds them to the VAEs, encoded to the posterior mean and decoded (no latent sca
 into GIMs as generation does; position error in neighbour spacings, mask IoU, face angle and
 long-face share against the input's, and the albedo VAE's error in /255 inside the mask.
 
+`--validation` samples eval_default.py's validation prompts against references and a floor of
+their own (synth seeds VALIDATION_SEEDS), for choosing sampling and extraction settings; the
+reported run then uses neither.
+
 References and floor are cached under --work (or a temporary folder) and reused.
 """
 
@@ -51,6 +55,7 @@ from gimdiff_cli import shape_metrics as sm  # noqa: E402
 
 REF_SEED = 1      # synth seed of the references (training used seed 0 only)
 FLOOR_SEED = 2    # synth seed of the floor set: disjoint from both
+VALIDATION_SEEDS = (3, 4)  # --validation: references and floor of their own, so that settings chosen there never see the reported ones
 SAMPLE_SEED = 0   # generation seed (each prompt's batch)
 DEFAULT_EXTRACT = {"stitch": True, "crease_angle": 60.0}  # as `gimdiff generate` extracts by default
 GRID_SAMPLES = 5
@@ -165,18 +170,21 @@ def floor(sets, settings: dict, points: int) -> dict:
     return out
 
 
-def prompts_for(category: str) -> list[str]:
-    from eval_default import PROMPTS  # the reported prompts; VALIDATION_PROMPTS stay unused
+def prompts_for(category: str, validation: bool = False) -> list[str]:
+    """The reported prompts of eval_default.py for `category`, or (validation) its validation
+    prompts, the ones settings are chosen on; the two sets share none."""
+    from eval_default import PROMPTS, VALIDATION_PROMPTS
 
-    return [p for p, c, _ in PROMPTS if c == category]
+    return [p for p, c, _ in (VALIDATION_PROMPTS if validation else PROMPTS) if c == category]
 
 
-def samples(backend, categories: list[str], n: int, gen: dict, settings: dict, points: int, timing: dict) -> dict:
+def samples(backend, categories: list[str], n: int, gen: dict, settings: dict, points: int, timing: dict,
+            validation: bool = False) -> dict:
     from gimdiff_cli.generate import GenerateRequest, generate
 
     out = {}
     for c in categories:
-        prompts = prompts_for(c)
+        prompts = prompts_for(c, validation)
         t = time.perf_counter()
         gims = [None] * n
         for i, prompt in enumerate(prompts):
@@ -331,6 +339,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int)
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float)
+    ap.add_argument("--validation", action="store_true",
+                    help="sample eval_default.py's validation prompts (for choosing settings; report the default set)")
     ap.add_argument("--chart-gap", type=int, default=2,
                     help="empty pixels between charts when converting references and floor: the model's "
                          "training data's (2, convert's default; the default model since issue 14: 4)")
@@ -364,15 +374,16 @@ def main() -> None:
         work.mkdir(parents=True, exist_ok=True)
 
     t = time.perf_counter()
-    ref_sets = synth_set(work, REF_SEED, categories, n, resolution, args.chart_gap)
+    ref_seed, floor_seed = VALIDATION_SEEDS if args.validation else (REF_SEED, FLOOR_SEED)
+    ref_sets = synth_set(work, ref_seed, categories, n, resolution, args.chart_gap)
     refs = references(ref_sets, args.points)
     timing["references (synth, convert, sample)"] = time.perf_counter() - t
     log(f"references ready ({timing['references (synth, convert, sample)']:.1f} s)")
     t = time.perf_counter()
-    flo = floor(synth_set(work, FLOOR_SEED, categories, n, resolution, args.chart_gap), settings, args.points)
+    flo = floor(synth_set(work, floor_seed, categories, n, resolution, args.chart_gap), settings, args.points)
     timing["floor (synth, convert, extract)"] = time.perf_counter() - t
     log(f"floor ready ({timing['floor (synth, convert, extract)']:.1f} s)")
-    samp = samples(backend, categories, n, gen, settings, args.points, timing)
+    samp = samples(backend, categories, n, gen, settings, args.points, timing, args.validation)
 
     t = time.perf_counter()
     results = {}
@@ -425,8 +436,8 @@ def main() -> None:
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
                "per_category": n, "points": args.points, "generation": gen, "extract": settings,
-               "chart_gap": args.chart_gap,
-               "seeds": {"references": REF_SEED, "floor": FLOOR_SEED, "samples": SAMPLE_SEED},
+               "chart_gap": args.chart_gap, "prompts": "validation" if args.validation else "reported",
+               "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
                "categories": results, "overall": overall, "roundtrip": rt, "seconds": timing, "objects": per_object}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
