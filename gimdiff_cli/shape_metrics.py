@@ -240,14 +240,9 @@ def mask_components(mask: np.ndarray) -> int:
 def neighbour_spacing(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> float:
     """Median 3D distance between 4-neighbour pixels of one chart: xyz (H, W, 3), mask (H, W)
     bool, chart (H, W) int -> float in xyz's units (NaN when no two such pixels touch)."""
-    xyz = np.asarray(xyz, np.float64)
-    ok = np.asarray(mask, bool)
-    d = []
-    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        same = ok[a] & ok[b] & (chart[a] == chart[b])
-        d.append(np.linalg.norm(xyz[a] - xyz[b], axis=-1)[same])
-    d = np.concatenate(d)
+    from gimdiff_cli.mesh.triangulate import neighbour_distances  # numpy only
+
+    d, _ = neighbour_distances(np.asarray(xyz, np.float64), np.where(np.asarray(mask, bool), chart, -1))
     return float(np.median(d)) if len(d) else float("nan")
 
 

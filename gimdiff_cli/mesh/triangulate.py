@@ -108,16 +108,22 @@ def _squared_diagonal(xyz: np.ndarray, w: int, n: int, i: int, j: int) -> np.nda
     return out
 
 
-def reference_spacing(xyz: np.ndarray, labels: np.ndarray, num_labels: int) -> np.ndarray:
-    """(K,) float32 per compact label 0..K-1: the median 3D distance between 4-neighbour pixels of
-    that chart, or of the whole object where that is larger (0 for a chart without neighbours)."""
+def neighbour_distances(xyz: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 3D distance between every pair of 4-neighbour pixels of one chart: xyz (H, W, 3),
+    labels (H, W) int (>= 0 inside a chart, -1 outside) -> (distances (N,) float32, label (N,))."""
     dist, lab = [], []
     for a, b, pa, pb in ((labels[:, 1:], labels[:, :-1], xyz[:, 1:], xyz[:, :-1]),
                          (labels[1:], labels[:-1], xyz[1:], xyz[:-1])):
         same = (a == b) & (a >= 0)
         dist.append(np.linalg.norm(pa[same] - pb[same], axis=-1))
         lab.append(a[same])
-    dist, lab = np.concatenate(dist).astype(np.float32), np.concatenate(lab)
+    return np.concatenate(dist).astype(np.float32), np.concatenate(lab)
+
+
+def reference_spacing(xyz: np.ndarray, labels: np.ndarray, num_labels: int) -> np.ndarray:
+    """(K,) float32 per compact label 0..K-1: the median 3D distance between 4-neighbour pixels of
+    that chart, or of the whole object where that is larger (0 for a chart without neighbours)."""
+    dist, lab = neighbour_distances(xyz, labels)
     out = np.zeros(num_labels, np.float32)
     if not len(dist):
         return out
