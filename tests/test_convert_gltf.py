@@ -21,6 +21,8 @@ from gimdiff_cli.convert.pipeline import convert_mesh
 from gimdiff_cli.errors import InputError
 
 WILD = SHARED_MESHES / "wild"
+# The real files live in ../shared, which a bare clone lacks: those tests skip there, as test_convert's do.
+needs_shared = pytest.mark.skipif(not WILD.is_dir(), reason="shared meshes absent")
 FLOAT, UBYTE, SHORT, USHORT, UINT = 5126, 5121, 5122, 5123, 5125
 # A 64 x 64 texture in four solid quadrants; glTF's UV (u right, v down) addresses it as an image.
 QUADRANTS = {"top_left": (220, 30, 30), "top_right": (30, 200, 40), "bottom_left": (40, 50, 210),
@@ -135,6 +137,7 @@ def source_positions(gim) -> np.ndarray:
 
 # --- real files: Draco and vertex colours -----------------------------------------------------
 
+@needs_shared
 def test_draco_box_decodes_positions_indices_and_takes_the_factor_alone():
     res = convert_mesh(WILD / "Box-draco" / "Box.gltf", resolution=64)
     assert res.report["faces"] == 12 and res.report["charts"] == 6
@@ -146,6 +149,7 @@ def test_draco_box_decodes_positions_indices_and_takes_the_factor_alone():
     assert_colour(res.gim.albedo[res.gim.mask].astype(int), srgb8([0.8, 0, 0]), tol=0)
 
 
+@needs_shared
 def test_draco_truck_matches_the_uncompressed_truck():
     draco = load_mesh(WILD / "CesiumMilkTruck-draco" / "CesiumMilkTruck.gltf")
     plain = load_mesh(SHARED_MESHES / "CesiumMilkTruck.glb")
@@ -166,6 +170,7 @@ def test_draco_truck_matches_the_uncompressed_truck():
     assert np.abs(a - b).mean() < 3.0  # Draco's UV step is up to 4 texels of the 2048 px texture
 
 
+@needs_shared
 @pytest.mark.parametrize("name", ["BoxTextured.glb", "CesiumMilkTruck.glb", "NegativeScaleTest.glb"])
 def test_reader_agrees_with_trimesh_on_plain_gltf(name):
     # Same faces in the same order (node tree, TRS, mirrored nodes), same UVs, same textures.
@@ -184,6 +189,7 @@ def test_reader_agrees_with_trimesh_on_plain_gltf(name):
         assert a.texture is None or np.array_equal(a.texture, b.texture)
 
 
+@needs_shared
 def test_vertex_colours_without_uvs_are_unwrapped_and_baked():
     # BoxVertexColors: the unit cube [0, 1]^3 whose COLOR_0 equals the position (linear RGB), no
     # material, no UVs: xatlas charts, and each pixel's colour is its own position.
