@@ -80,7 +80,7 @@ def ort_session(onnx_bundle: Path, **settings):
     """The backend's session (its defaults), with `settings` overriding attributes or config entries."""
     import onnxruntime as ort
 
-    from gimdiff_cli.runtime.onnx_backend import session_options
+    from gimdiff_cli.runtime.onnx_session import session_options
 
     options = session_options(settings.pop("intra_op_num_threads", None), settings.pop("spinning", False))
     for key, value in settings.items():

@@ -315,7 +315,7 @@ def grid_picture(refs: dict, samp: dict, size: int = 128) -> np.ndarray:
 
 def roundtrip_model(model: Path) -> Path | None:
     """The torch bundle to round-trip with: the model itself, or the default model's torch form."""
-    from gimdiff_cli.models.bundle import read_index
+    from gimdiff_cli.bundle_index import read_index
     from gimdiff_cli.models.default import ASSETS, default_model
 
     if read_index(model).get("backend", "torch") == "torch":

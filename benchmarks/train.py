@@ -111,7 +111,7 @@ def gpu_pair(config: str, resolution: int, batch: int, steps: int, device: str, 
 
     from gimdiff_cli.models.geometry_vae import make_geometry_vae
     from gimdiff_cli.models.pair import CollaborativeUNet
-    from gimdiff_cli.models.text import CLIPText
+    from gimdiff_cli.text.encoders import CLIPText
     from gimdiff_cli.sampling.schedule import Schedule
     from gimdiff_cli.train import stages
     from gimdiff_cli.train.tiny_base import write_tiny_tokenizer

@@ -301,8 +301,9 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
     import torch
 
     from gimdiff_cli import __version__
-    from gimdiff_cli.models.bundle import FORMAT, FORMAT_VERSION, INDEX, bundle_settings, load_bundle, read_index
-    from gimdiff_cli.models.text import SentenceText
+    from gimdiff_cli.bundle_index import FORMAT, FORMAT_VERSION, INDEX, bundle_settings, read_index
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.text.encoders import SentenceText
 
     say = progress or (lambda line: None)
     bundle, out = Path(bundle), Path(out)

@@ -457,3 +457,128 @@ def test_compile_gives_the_same_training(tmp_path, sample):
     train(cfg, tmp_path / "eager")
     train(apply_override(cfg, "compile=true"), tmp_path / "compiled")
     assert_same_weights(final_weights(tmp_path / "eager"), final_weights(tmp_path / "compiled"), atol=1e-4)
+
+
+# -- precomputed latents -----------------------------------------------------------------------
+
+
+def pair_only(sample, *extra):
+    """The tiny config's pair stage alone, from the sample bundle (its VAEs are final), 16 px."""
+    import dataclasses
+
+    cfg = load_config(TINY, sets(sample, *SHORT, "stages.3.steps=12", "data.rotations=[0, 90]", "log_every=1",
+                                 *extra))
+    return dataclasses.replace(cfg, stages=(cfg.stages[3],))
+
+
+def chunk_bytes(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.glob("chunk_*.safetensors"))}
+
+
+def test_precompute_is_sharded_resumable_and_deterministic(tmp_path, sample):
+    from gimdiff_cli.train.latents import precompute
+
+    args = dict(resolution=16, rotations=(0, 90), contexts=True, chunk_size=2)
+    whole = precompute(sample["bundle"], sample["gims"], tmp_path / "whole", **args)
+    assert whole.written >= 2 and whole.skipped == 0
+    r = cli("precompute", sample["bundle"], sample["gims"], "-o", tmp_path / "sharded", "--resolution", 16,
+            "--rotations", "0,90", "--contexts", "--chunk-size", 2, "--shard", "1/2")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(tmp_path / "sharded") and "left to other shards" in r.stderr
+    first = precompute(sample["bundle"], sample["gims"], tmp_path / "sharded", shard=(0, 2), **args)
+    assert first.others == whole.written - first.written
+    assert chunk_bytes(tmp_path / "sharded") == chunk_bytes(tmp_path / "whole")  # shards change no byte
+    assert precompute(sample["bundle"], sample["gims"], tmp_path / "whole", **args).written == 0  # resumes: all done
+    (tmp_path / "whole" / "chunk_00001.safetensors").unlink()
+    again = precompute(sample["bundle"], sample["gims"], tmp_path / "whole", **args)
+    assert (again.written, again.skipped) == (1, whole.written - 1)
+    assert chunk_bytes(tmp_path / "whole") == chunk_bytes(tmp_path / "sharded")
+    with pytest.raises(InputError, match="made with other settings"):
+        precompute(sample["bundle"], sample["gims"], tmp_path / "whole", **{**args, "resolution": 32})
+
+
+def test_training_from_precomputed_latents_equals_encoding_on_the_fly(tmp_path, sample, monkeypatch):
+    from gimdiff_cli.train import data, loop
+    from gimdiff_cli.train.latents import precompute
+
+    cfg = pair_only(sample)
+    events = []
+    loop.train(cfg, tmp_path / "fly", callback=events.append)  # single-object encodings (the caches)
+    assert any("caching contexts, albedo_vae posteriors, geometry_vae posteriors" in e.get("text", "") for e in events)
+    precompute(sample["bundle"], sample["gims"], tmp_path / "latents", resolution=16, rotations=(0, 90),
+               contexts=True, batch_size=1)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a GIM was read or an encoder ran in a step")
+
+    monkeypatch.setattr(data, "unrotated_arrays", forbidden)
+    with torch.no_grad():
+        from gimdiff_cli.train.stages import open_models
+
+        check = open_models(sample["bundle"], torch.device("cpu"))
+    monkeypatch.setattr(type(check.albedo_vae), "encode", forbidden)
+    monkeypatch.setattr(type(check.geometry_vae), "encode", forbidden)
+    events = []
+    stored = apply_override(cfg, f"data.latents=[{tmp_path / 'latents'}]")
+    loop.train(stored, tmp_path / "stored", callback=events.append)
+    assert any("reading latents from" in e.get("text", "") and "caching" not in e.get("text", "") for e in events)
+    monkeypatch.undo()
+    assert [r["loss"] for r in rows(tmp_path / "stored")] == [r["loss"] for r in rows(tmp_path / "fly")]
+    assert_same_weights(final_weights(tmp_path / "fly"), final_weights(tmp_path / "stored"))  # bit for bit
+
+
+def test_a_store_that_does_not_fit_the_run_is_refused_by_name(tmp_path, sample):
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.train.latents import precompute
+    from gimdiff_cli.train.loop import train
+
+    other, _ = init_model(sample["tiny_sd"], tmp_path / "other", seed=1)  # another random geometry VAE
+    precompute(other, sample["gims"], tmp_path / "other_vae", resolution=16, rotations=(0, 90))
+    precompute(sample["bundle"], sample["gims"], tmp_path / "one_rotation", resolution=16, rotations=(0,),
+               chunk_size=2)
+    cfg = pair_only(sample, "stages.*.steps=1")
+    with pytest.raises(InputError, match="other_vae.*made by another geometry_vae"):
+        train(apply_override(cfg, f"data.latents=[{tmp_path / 'other_vae'}]"), tmp_path / "a")
+    with pytest.raises(InputError, match=r"draws rotations \[0, 90\], the store holds \[0\]"):
+        train(apply_override(cfg, f"data.latents=[{tmp_path / 'one_rotation'}]"), tmp_path / "b")
+    (tmp_path / "one_rotation" / "chunk_00000.safetensors").unlink()
+    with pytest.raises(InputError, match="chunk_00000.safetensors: missing"):
+        train(apply_override(apply_override(cfg, "data.rotations=[0]"), f"data.latents=[{tmp_path / 'one_rotation'}]"),
+              tmp_path / "c")
+
+
+def test_zero_sharded_adamw_on_two_processes_and_validation_split_over_the_ranks(tmp_path, sample):
+    from gimdiff_cli.train.loop import train
+
+    overrides = sets(sample, *SHORT, "stages.0.steps=2", "stages.1.steps=1", "stages.2.steps=1", "stages.3.steps=4",
+                     "checkpoint_every=2")
+    prompts = "validation={prompts: [a red box, a blue ball, a green cone], every: 2, steps: 2, guidance: 3.0}"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          "-m", "gimdiff_cli", "train", str(TINY), "-o", str(tmp_path / "zero"),
+                          *(f"--set={s}" for s in [*overrides, "zero=true", prompts])],
+                         capture_output=True, text=True, env=env, timeout=600)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    rows_v = [json.loads(line) for line in (tmp_path / "zero" / "validation.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows_v] == [6, 8]  # the pair stage's step 2 (global 6) and its last (global 8)
+    assert all(len(r["files"]) == 6 for r in rows_v)  # 3 prompts (.npz + .png), shared between the ranks
+    train(load_config(TINY, [*overrides, "stages.*.grad_accum=2"]), tmp_path / "one")
+    assert_same_weights(final_weights(tmp_path / "zero"), final_weights(tmp_path / "one"), atol=1e-5)
+
+
+def test_validation_samples_with_the_ema_weights(tmp_path, sample):
+    """At a stage's last step the EMA becomes the weights: the validation sample then equals what
+    the trained bundle generates."""
+    from gimdiff_cli.generate import GenerateRequest, generate
+    from gimdiff_cli.gim import load_gim
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.runtime.torch_backend import TorchBackend
+    from gimdiff_cli.train.loop import train
+
+    cfg = pair_only(sample, "stages.*.steps=3", "validation={prompts: [a red box], every: 100, steps: 2, guidance: 3.0}",
+                    "ema.decay=0.5")
+    model = train(cfg, tmp_path / "run")
+    (seen,) = sorted((tmp_path / "run" / "validation").glob("*/00.npz"))
+    backend = TorchBackend(load_bundle(model), "cpu", torch.float32)
+    fresh = generate(backend, GenerateRequest(prompt="a red box", seed=0, steps=2, guidance=3.0, resolution=16)).gims[0]
+    np.testing.assert_allclose(load_gim(seen).xyz, fresh.xyz, atol=1e-4)

@@ -67,3 +67,16 @@ def mesh_settings(options: dict) -> tuple[dict, str | None, float]:
                "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces"),
                "smooth": options.pop("smooth"), "max_edge_ratio": options.pop("max_edge_ratio")}
     return extract, options.pop("preview"), options.pop("explode")
+
+
+def parse_shard(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[int, int]:
+    """A click callback for `--shard I/N` -> (I, N); (0, 1) when not given."""
+    if value is None:
+        return (0, 1)
+    try:
+        index, count = (int(x) for x in value.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"{value}: want I/N, e.g. 3/16") from None
+    if count < 1 or not 0 <= index < count:
+        raise click.BadParameter(f"{value}: want 0 <= I < N")
+    return (index, count)

@@ -28,7 +28,7 @@ def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int
         message(f"warning: {base}: {w}")
     import json
 
-    from gimdiff_cli.models.bundle import read_index
+    from gimdiff_cli.bundle_index import read_index
     from gimdiff_cli.sampling.schedule import sampling_schedule
 
     scheduler = json.loads((path / read_index(path)["components"]["scheduler"] / "scheduler_config.json").read_text())

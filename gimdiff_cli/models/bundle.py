@@ -24,37 +24,8 @@ from pathlib import Path
 
 from exporters.atomic import replace_folder
 from gimdiff_cli import __version__
+from gimdiff_cli.bundle_index import COMPONENTS, FORMAT, FORMAT_VERSION, INDEX, read_index
 from gimdiff_cli.errors import InputError
-from gimdiff_cli.jsonfile import read_json_object
-
-INDEX = "gimdiff_bundle.json"
-FORMAT = "gimdiff-bundle"
-FORMAT_VERSION = 1
-COMPONENTS = ("pair", "albedo_vae", "geometry_vae", "text_encoder", "tokenizer", "scheduler")
-
-
-def read_index(path: str | os.PathLike) -> dict:
-    """The bundle's index (no torch needed), validated: format, version, components present."""
-    path = Path(path)
-    index_path = path / INDEX
-    if not path.is_dir():
-        raise InputError(f"{path}: not a folder (a gimdiff bundle is a folder with {INDEX})")
-    index = read_json_object(index_path, missing=f"missing (is {path} a gimdiff bundle?)")
-    if index.get("format") != FORMAT:
-        raise InputError(f"{index_path}: not a gimdiff bundle index (format {index.get('format')!r})")
-    version = index.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise InputError(f"{index_path}: bundle format version {version!r} is newer than this gimdiff reads ({FORMAT_VERSION})")
-    for name, folder in index.get("components", {}).items():
-        if not (path / folder).is_dir():
-            raise InputError(f"{path / folder}: missing (component {name!r} of {index_path})")
-    return index
-
-
-def bundle_settings(index: dict) -> dict:
-    """An index without what each writer sets itself (format, version, backend, creator,
-    component folders): the settings a derived bundle carries over."""
-    return {k: v for k, v in index.items() if k not in ("format", "format_version", "backend", "created_by", "components")}
 
 
 @dataclass(eq=False)
@@ -74,38 +45,20 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
     """Load a torch bundle from a local folder onto `device` in `dtype` (default float32); the
     geometry VAE is always float32 (positions)."""
     import torch
-    from diffusers import AutoencoderKL
 
     from gimdiff_cli.models.pair import CollaborativeUNet
-    from gimdiff_cli.models.patch_codec import geometry_codec_from_config
-    from gimdiff_cli.models.text import open_text_encoder
+    from gimdiff_cli.text.encoders import open_text_encoder
     from gimdiff_cli.models.weights import load_weights, read_config
 
     path = Path(path)
-    index = read_index(path)
-    if index.get("backend", "torch") != "torch":
-        raise InputError(f"{path / INDEX}: a {index.get('backend')} bundle, not a torch one")
-    comp = {name: path / index["components"][name] for name in COMPONENTS if name in index["components"]}
-    missing = [c for c in COMPONENTS if c not in comp]
-    if missing:
-        raise InputError(f"{path / INDEX}: components {', '.join(missing)} are not listed")
+    index, comp = torch_components(path)
     dtype = dtype or torch.float32
     try:
         pair = CollaborativeUNet.from_config(read_config(comp["pair"]))
     except ValueError as e:
         raise InputError(f"{comp['pair'] / 'config.json'}: {e}") from None
     load_weights(pair, comp["pair"])
-    vaes = []
-    for name in ("albedo_vae", "geometry_vae"):
-        config = read_config(comp[name])
-        vae = geometry_codec_from_config(config) if name == "geometry_vae" else AutoencoderKL.from_config(config)
-        load_weights(vae, comp[name])
-        vae = vae.to(device=device)
-        # (diffusers warns on any .to(dtype), even a no-op one.) The geometry decoder stays float32:
-        # bf16 rounds model-space positions by 1e-3 to 3e-3, up to a pixel spacing at 768 px.
-        if dtype != torch.float32 and name == "albedo_vae":
-            vae = vae.to(dtype=dtype)
-        vaes.append(vae.eval().requires_grad_(False))
+    vaes = [load_vae(comp, name, device, dtype) for name in ("albedo_vae", "geometry_vae")]
     text = open_text_encoder(comp["text_encoder"], comp["tokenizer"], device=device, dtype=dtype)
     sched_path = comp["scheduler"] / "scheduler_config.json"
     if not sched_path.is_file():
@@ -113,6 +66,37 @@ def load_bundle(path: str | os.PathLike, device: str = "cpu", dtype=None) -> Tor
     return TorchBundle(path=path, index=index, pair=pair.to(device=device, dtype=dtype).eval(),
                        albedo_vae=vaes[0], geometry_vae=vaes[1], text=text,
                        scheduler_config=json.loads(sched_path.read_text()))
+
+
+def torch_components(path: Path) -> tuple[dict, dict[str, Path]]:
+    """A torch bundle's index and its component folders by name; InputError when one is not listed."""
+    index = read_index(path)
+    if index.get("backend", "torch") != "torch":
+        raise InputError(f"{path / INDEX}: a {index.get('backend')} bundle, not a torch one")
+    comp = {name: path / index["components"][name] for name in COMPONENTS if name in index["components"]}
+    missing = [c for c in COMPONENTS if c not in comp]
+    if missing:
+        raise InputError(f"{path / INDEX}: components {', '.join(missing)} are not listed")
+    return index, comp
+
+
+def load_vae(components: dict[str, Path], name: str, device: str = "cpu", dtype=None):
+    """One of a bundle's two image codecs ("albedo_vae" or "geometry_vae"), frozen, in eval mode,
+    on `device`. The geometry codec stays float32 whatever `dtype`: bf16 rounds model-space
+    positions by 1e-3 to 3e-3, up to a pixel spacing at 768 px."""
+    import torch
+    from diffusers import AutoencoderKL
+
+    from gimdiff_cli.models.patch_codec import geometry_codec_from_config
+    from gimdiff_cli.models.weights import load_weights, read_config
+
+    config = read_config(components[name])
+    vae = geometry_codec_from_config(config) if name == "geometry_vae" else AutoencoderKL.from_config(config)
+    load_weights(vae, components[name])
+    vae = vae.to(device=device)
+    if dtype not in (None, torch.float32) and name == "albedo_vae":  # (diffusers warns on any .to(dtype))
+        vae = vae.to(dtype=dtype)
+    return vae.eval().requires_grad_(False)
 
 
 def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text_model, tokenizer_dir: Path | None,
@@ -123,7 +107,7 @@ def save_bundle(path: str | os.PathLike, *, pair, albedo_vae, geometry_vae, text
     text_model: a transformers CLIP text model (saved as safetensors, its tokenizer files copied
     from `tokenizer_dir`), or a `models.text.SentenceText` (its folder copied as text_encoder/,
     which is the tokenizer component too; `tokenizer_dir` unused)."""
-    from gimdiff_cli.models.text import SentenceText
+    from gimdiff_cli.text.encoders import SentenceText
     from gimdiff_cli.models.weights import save_weights
 
     path = Path(path)

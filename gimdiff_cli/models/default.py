@@ -61,8 +61,9 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     import torch
 
     from exporters.onnx import export_onnx, store_initializers_fp16
-    from gimdiff_cli.models.bundle import bundle_settings, load_bundle, save_bundle
-    from gimdiff_cli.models.text import SentenceText
+    from gimdiff_cli.bundle_index import bundle_settings
+    from gimdiff_cli.models.bundle import load_bundle, save_bundle
+    from gimdiff_cli.text.encoders import SentenceText
 
     src = load_bundle(trained)
     if not isinstance(src.text, SentenceText):

@@ -3,7 +3,7 @@
 The SD folder gives the frozen base UNet, its VAE (the albedo VAE), text encoder, tokenizer and
 scheduler; the geometry branch (an architectural clone) and the geometry VAE are fresh, randomly
 initialised (seeded), and the exchange layers are zero, ready for `gimdiff train`. The text encoder
-may instead be a sentence-onnx folder (models/text.py; the default model's), which needs no
+may instead be a sentence-onnx folder (text/encoders.py; the default model's), which needs no
 tokenizer folder beside it. Context width,
 heads, projection type and prediction type are read from the folder's configs, so SD 1.x- and
 SD 2.x-style folders both work; nothing is assumed.
@@ -25,7 +25,7 @@ def check_sd_folder(sd_dir: Path) -> dict:
     index = sd_dir / "model_index.json"
     if not index.is_file():
         raise InputError(f"{index}: missing (want a diffusers-format Stable Diffusion folder)")
-    from gimdiff_cli.models.text import SENTENCE_KIND, text_kind  # (torch: not at import)
+    from gimdiff_cli.text.encoders import SENTENCE_KIND, text_kind  # (torch: not at import)
 
     sentence = (sd_dir / "text_encoder" / "config.json").is_file() and text_kind(sd_dir / "text_encoder") == SENTENCE_KIND
     for name in SD_COMPONENTS:
@@ -73,7 +73,7 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     from gimdiff_cli.models.geometry_vae import make_geometry_vae, vae_scale_factor
     from gimdiff_cli.models.pair import CollaborativeUNet
     from gimdiff_cli.models.patch_codec import PatchGeometryCodec
-    from gimdiff_cli.models.text import SENTENCE_KIND, SentenceText, text_kind
+    from gimdiff_cli.text.encoders import SENTENCE_KIND, SentenceText, text_kind
     from gimdiff_cli.models.weights import load_weights, read_config
 
     sd_dir = Path(sd_dir)

@@ -25,7 +25,7 @@ from gimdiff_cli.errors import InputError
 
 def open_backend(model: str | os.PathLike, backend: str = "auto", device: str = "auto", dtype: str = "auto"):
     """Open the bundle at `model` with the backend it was exported for (or the one asked for)."""
-    from gimdiff_cli.models.bundle import read_index
+    from gimdiff_cli.bundle_index import read_index
 
     index = read_index(Path(model))
     made_for = index.get("backend", "torch")

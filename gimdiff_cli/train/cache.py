@@ -86,12 +86,14 @@ class FrozenEncodings:
 
 
 def plan(kind: str, text, vaes: dict[str, nn.Module], captions: set[str], objects: int, rotations: int,
-         resolution: int, samples: int, budget_bytes: int) -> tuple[FrozenEncodings, int]:
+         resolution: int, samples: int, budget_bytes: int,
+         precomputed: frozenset[str] = frozenset()) -> tuple[FrozenEncodings, int]:
     """The stage's caches and the bytes they will take when full (module docstring).
 
     kind: "base" (albedo latents, contexts) or "pair" (both latents, contexts); any other kind
     gets no caches. captions: every caption of the data set ("" is added: caption dropout).
     samples: the samples this process draws in the stage (steps x its share of the batch).
+    precomputed: what a latent store provides ("contexts", VAE names): never cached.
     """
     from gimdiff_cli.train.stages import latent_shape
 
@@ -104,6 +106,7 @@ def plan(kind: str, text, vaes: dict[str, nn.Module], captions: set[str], object
         entries = objects * rotations
         wanted.append((name, entries, entries * 2 * math.prod(latent_shape(vaes[name], resolution)) * 4))
     on, total = [], 0
+    wanted = [w for w in wanted if w[0] not in precomputed]
     for what, entries, size in sorted(wanted, key=lambda w: w[2]):  # the smallest first: most entries per byte
         if samples >= MIN_VISITS * entries and total + size <= budget_bytes:
             on.append(what)

@@ -144,7 +144,8 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
     """The trained model as a bundle that `gimdiff generate --model` reads: the start bundle's
     settings with "trained": true, the default resolution the pair last trained at, and a
     "training" summary. `models` is a stages.Models; `stages_cfg` the config's stages."""
-    from gimdiff_cli.models.bundle import bundle_settings, save_bundle
+    from gimdiff_cli.bundle_index import bundle_settings
+    from gimdiff_cli.models.bundle import save_bundle
 
     keep = bundle_settings(models.index)
     defaults = dict(keep.get("defaults", {}))

@@ -19,7 +19,7 @@ from typing import Any
 from gimdiff_cli.errors import InputError
 
 STAGE_KINDS = ("vae", "albedo_vae", "pair", "base")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -37,6 +37,10 @@ class DataConfig:
     # in base and pair stages, then decoded training arrays (train/cache.py). Results do not
     # depend on it; 0 turns caching off.
     cache_mb: int = 2048
+    # `gimdiff precompute` folders (train/latents.py): base and pair stages at a store's resolution
+    # read its posteriors (and contexts) instead of GIMs, with no encoder in the step. Stages at
+    # other resolutions encode on the fly. Results are those of encoding on the fly.
+    latents: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         bad = [r for r in self.rotations if r not in (0, 90, 180, 270)]
@@ -139,9 +143,11 @@ class TrainConfig:
     base: BaseModelConfig = field(default_factory=BaseModelConfig)
     # Run in order; a later stage starts from the weights the earlier ones left.
     stages: tuple[StageConfig, ...] = ()
-    # "bf16": autocast matmuls and convolutions to bfloat16 (weights, optimiser state and the loss
-    # stay float32): the A100/H100 default, about 2x faster. "fp32" for CPUs and debugging.
-    precision: str = "fp32"
+    # "bf16": autocast matmuls and convolutions to bfloat16 (trained weights, optimiser state and the
+    # loss stay float32; the frozen base, albedo VAE and text encoder are stored in bf16 for the
+    # stage): the A100/H100 default, about 2x faster. "fp32" for CPUs and debugging. "auto": bf16
+    # on CUDA, fp32 elsewhere (bf16 autocast is slower than fp32 for small UNets on a CPU).
+    precision: str = "auto"
     # "auto": CUDA (cuda:LOCAL_RANK under torchrun) when present, else the CPU.
     device: str = "auto"
     ema: EMAConfig = field(default_factory=EMAConfig)
@@ -161,8 +167,12 @@ class TrainConfig:
     # Recompute activations in backward instead of storing them: ~35% slower, a fraction of the
     # memory; what lets 768 px fit. Works on CPU too.
     gradient_checkpointing: bool = False
-    # torch.compile the trained network (CUDA; first steps slower while it compiles).
+    # torch.compile the trained network (CUDA; first steps slower while it compiles), after DDP.
     compile: bool = False
+    # Several processes: shard the AdamW moments over the ranks (ZeroRedundancyOptimizer), 8 bytes a
+    # trained parameter become 8 / world; what lets the SD-2.1-size pair train on 40 GB cards
+    # (docs/training.md, "Memory"). Results equal unsharded AdamW's up to reduction order.
+    zero: bool = False
 
     def __post_init__(self) -> None:
         if not self.stages:

@@ -204,11 +204,16 @@ class GIMDataset:
     worker holds its own): reading and resampling a GIM is a pure function of its file, so a
     cached sample is exactly a fresh one. Once the budget is full, new objects are read each time."""
 
-    def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0):
+    def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0, latents=None):
         self.stream, self.resolution, self.azimuth = stream, int(resolution), azimuth
         self.cache_bytes, self._cache, self._used = int(cache_bytes), {}, 0
+        self.latents = latents  # a checked latents.LatentStore: posteriors instead of images
 
     def __getitem__(self, spec: SampleSpec) -> dict:
+        keys = {"caption": spec.caption, "seed": spec.seed, "timestep": spec.timestep, "index": spec.index,
+                "rotation": spec.rotation, "resolution": self.resolution}
+        if self.latents is not None:
+            return {**self.latents.sample(spec.index, spec.rotation, spec.caption), **keys}
         arrays = self._cache.get(spec.index)
         if arrays is None:
             arrays = unrotated_arrays(self.stream.items[spec.index].path, self.resolution, self.azimuth)
@@ -216,34 +221,41 @@ class GIMDataset:
             if self._used + size <= self.cache_bytes:
                 self._cache[spec.index], self._used = arrays, self._used + size
         geometry, albedo = rotated(*arrays, spec.rotation)
-        return {"geometry": geometry, "albedo": albedo, "caption": spec.caption, "seed": spec.seed,
-                "timestep": spec.timestep, "index": spec.index, "rotation": spec.rotation}
+        return {"geometry": geometry, "albedo": albedo, **keys}
 
 
 def collate(samples: list[dict]) -> dict:
-    """Stack samples into a batch: tensors for arrays and numbers, lists for captions, seeds and keys."""
+    """Stack samples into a batch: tensors for arrays and numbers, lists for captions, seeds and keys.
+    Samples from a latent store carry "posterior" ({vae: (mean, std)}) and maybe "context" instead
+    of "geometry" and "albedo"."""
     import torch
 
-    return {"geometry": torch.from_numpy(np.stack([s["geometry"] for s in samples])),
-            "albedo": torch.from_numpy(np.stack([s["albedo"] for s in samples])),
-            "caption": [s["caption"] for s in samples],
-            "seed": [s["seed"] for s in samples],
-            "index": [s["index"] for s in samples],
-            "rotation": [s["rotation"] for s in samples],
+    def stack(arrays) -> torch.Tensor:
+        return torch.from_numpy(np.stack(list(arrays)))
+
+    batch = {name: stack(s[name] for s in samples) for name in ("geometry", "albedo", "context") if name in samples[0]}
+    if "posterior" in samples[0]:
+        batch["posterior"] = {vae: tuple(stack(s["posterior"][vae][k] for s in samples) for k in (0, 1))
+                              for vae in samples[0]["posterior"]}
+    return {**batch, **{key: [s[key] for s in samples] for key in ("caption", "seed", "index", "rotation")},
+            "resolution": samples[0]["resolution"],
             "timestep": torch.tensor([s["timestep"] for s in samples], dtype=torch.long)}
 
 
 def micro_batches(stream: SampleStream, resolution: int, azimuth: str, *, start_step: int, steps: int, rank: int,
-                  world: int, grad_accum: int, batch_size: int, num_workers: int = 0, cache_bytes: int = 0):
+                  world: int, grad_accum: int, batch_size: int, num_workers: int = 0, cache_bytes: int = 0,
+                  latents=None, pin_memory: bool = False):
     """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order.
-    cache_bytes: memory for decoded arrays, per process (GIMDataset)."""
+    cache_bytes: memory for decoded arrays, per process (GIMDataset); latents: a checked LatentStore
+    to read instead of the GIMs; pin_memory: page-locked batches, for non-blocking copies to a GPU."""
     from torch.utils.data import DataLoader
 
     keys = ([stream.micro_batch(k, j, rank, world, grad_accum, batch_size) for j in range(grad_accum)]
             for k in range(start_step, steps))
     sampler = _Flatten(keys, (steps - start_step) * grad_accum)
-    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes), batch_sampler=sampler, collate_fn=collate,
-                      num_workers=num_workers)
+    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes, latents), batch_sampler=sampler,
+                      collate_fn=collate, num_workers=num_workers, pin_memory=pin_memory,
+                      persistent_workers=False, prefetch_factor=4 if num_workers else None)
 
 
 class _Flatten:

@@ -27,6 +27,7 @@ from gimdiff_cli.train import checkpoint as ckpt
 from gimdiff_cli.train import stages
 from gimdiff_cli.train.config import StageConfig, TrainConfig, differences
 from gimdiff_cli.train.data import SampleStream, micro_batch_size, micro_batches, read_items
+from gimdiff_cli.train.latents import LatentStore
 
 METRICS = "metrics.jsonl"
 
@@ -91,6 +92,18 @@ class EMA:
     def copy_to_params(self) -> None:
         for s, p in zip(self.shadow, self.params):
             p.copy_(s)
+
+    @contextlib.contextmanager
+    def applied(self):
+        """The averaged weights in the parameters for the block, the live ones back after it."""
+        live = [p.detach().clone() for p in self.params]
+        self.copy_to_params()
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for p, x in zip(self.params, live):
+                    p.copy_(x)
 
     def state_dict(self) -> dict:
         return {"decay": self.decay, "updates": self.updates, "shadow": dict(zip(self.names, self.shadow))}
@@ -179,6 +192,19 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
     return model_dir
 
 
+def latent_store(cfg: TrainConfig, i: int, models: stages.Models, items) -> LatentStore | None:
+    """The `data.latents` store at stage i's resolution, checked against the run, when the stage
+    encodes (base, pair) and one is configured; else None (the stage encodes on the fly)."""
+    stage = cfg.stages[i]
+    if stage.kind not in ("base", "pair"):
+        return None
+    stores = [LatentStore(path) for path in cfg.data.latents]
+    store = next((s for s in stores if s.resolution == stage.resolution), None)
+    if store is not None:
+        store.check(models, items, cfg.data.path, tuple(cfg.data.rotations), f"stages.{i}", stage.kind)
+    return store
+
+
 def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, items, run_dir: Path, dist: Dist,
                emit, start: int, state: dict | None) -> None:
     stage = cfg.stages[i]
@@ -190,7 +216,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
     named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
-    optimizer = torch.optim.AdamW(params, lr=stage.lr, betas=(0.9, 0.999), weight_decay=stage.weight_decay)
+    optimizer = make_optimizer(params, stage, cfg.zero and dist.world > 1)
     ema = EMA(named, cfg.ema.decay) if cfg.ema.enabled else None
     if state is not None:
         if state["param_names"] != [n for n, _ in named]:
@@ -198,26 +224,35 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         optimizer.load_state_dict(state["optimizer"])
         if ema is not None and state["ema"] is not None:
             ema.load_state_dict(state["ema"])
-    model = torch.compile(objective) if cfg.compile else objective
+    model = objective
     if dist.world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
         DDP._set_params_and_buffers_to_ignore_for_model(model, frozen)  # no broadcast of the frozen base
-        model = DDP(model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
-    autocast = torch.autocast(dist.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+        # Gradients as views into DDP's buckets: no second copy of them (3.5 GB at SD 2.1 size).
+        model = DDP(model, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None,
+                    gradient_as_bucket_view=True)
+    if cfg.compile:  # after DDP, as PyTorch documents: DDP's bucketing then splits the compiled graph
+        model = torch.compile(model)
+    bf16 = resolved_precision(cfg, dist.device) == "bf16"
+    autocast = torch.autocast(dist.device.type, dtype=torch.bfloat16, enabled=bf16)
+    restore_frozen = stages.lower_frozen(stage.kind, models, torch.bfloat16 if bf16 else torch.float32)
     stream = SampleStream(tuple(items), cfg.seed, i, cfg.data.rotations, cfg.caption_dropout,
                           models.schedule.num_train_timesteps)
     budget = cfg.data.cache_mb * 2**20
+    store = latent_store(cfg, i, models, items)
     # Sized on the whole stage (not what is left of it), so that a resumed run caches alike.
     encodings, reserved = cache.plan(stage.kind, models.text, models.vaes,
                                      {c for item in items for c in item.captions}, len(items),
                                      len(set(cfg.data.rotations)), stage.resolution,
-                                     stage.steps * stage.batch_size // dist.world, budget)
+                                     stage.steps * stage.batch_size // dist.world, budget,
+                                     store.provides if store else frozenset())
     loader = micro_batches(stream, stage.resolution, models.azimuth, start_step=start, steps=stage.steps,
                            rank=dist.rank, world=dist.world, grad_accum=stage.grad_accum,
                            batch_size=stage.batch_size, num_workers=cfg.data.num_workers,
-                           cache_bytes=(budget - reserved) // max(1, cfg.data.num_workers))
+                           cache_bytes=(budget - reserved) // max(1, cfg.data.num_workers), latents=store,
+                           pin_memory=dist.device.type == "cuda")
     batches = iter(loader)
     parts = stages.PARTS[stage.kind]
     # Sums since the last metrics row: loss, parts, grad norm, steps (saved in checkpoints, so that a
@@ -228,6 +263,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     last_loss, t_log, n_log = None, time.perf_counter(), 0
     emit({"type": "message", "text": f"stage {i} ({stage.kind}): steps {start}..{stage.steps} at "
           f"{stage.resolution} px, batch {stage.batch_size} ({dist.world} x {stage.grad_accum} x {micro})"
+          + (f", reading latents from {store.folder}" if store else "")
           + (f", caching {encodings.describe()} ({reserved / 2**20:.0f} MiB)" if reserved else "")})
     for step in range(start, stage.steps):
         lr = lr_at(stage, step)
@@ -266,11 +302,8 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
             if dist.main:
                 ckpt.append_row(run_dir / METRICS, row)
             emit({"type": "log", "row": row})
-        if cfg.validation and stage.kind == "pair" and dist.main and (g % cfg.validation.every == 0 or last_step):
-            v = cfg.validation
-            files = stages.sample_validation(models, v.prompts, run_dir / "validation" / f"step_{g:08d}",
-                                             stage.resolution, v.steps, v.guidance)
-            ckpt.append_row(run_dir / "validation.jsonl", {"step": g, "prompts": list(v.prompts), "files": files})
+        if cfg.validation and stage.kind == "pair" and (g % cfg.validation.every == 0 or last_step):
+            _validate(cfg, models, run_dir, dist, ema, g, stage.resolution)
             objective.train()
         if g % cfg.checkpoint_every == 0 and not last_step:
             _checkpoint(cfg, models, run_dir, dist, emit, g, i, step + 1, False, optimizer, ema, named, acc)
@@ -278,6 +311,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
               "loss": last_loss})
     # End of stage: the average replaces the weights, a VAE measures its latent scale, checkpoint.
     del batches, loader
+    restore_frozen()
     if ema is not None:
         ema.copy_to_params()
     stages.set_gradient_checkpointing(stage.kind, models, False)
@@ -293,15 +327,61 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
                 torch.zeros_like(acc))
 
 
+def resolved_precision(cfg: TrainConfig, device: torch.device) -> str:
+    """The config's precision with "auto" decided: bf16 on CUDA, fp32 elsewhere."""
+    if cfg.precision == "auto":
+        return "bf16" if device.type == "cuda" else "fp32"
+    return cfg.precision
+
+
+def make_optimizer(params: list[torch.nn.Parameter], stage: StageConfig, zero: bool) -> torch.optim.Optimizer:
+    """AdamW; with `zero` (several processes) sharded over the ranks (ZeroRedundancyOptimizer: each
+    holds the moments of 1/world of the parameters, docs/training.md "Memory")."""
+    kwargs = dict(lr=stage.lr, betas=(0.9, 0.999), weight_decay=stage.weight_decay)
+    if not zero:
+        return torch.optim.AdamW(params, **kwargs)
+    from torch.distributed.optim import ZeroRedundancyOptimizer
+
+    return ZeroRedundancyOptimizer(params, optimizer_class=torch.optim.AdamW, **kwargs)
+
+
+def _optimizer_state(optimizer: torch.optim.Optimizer | None, dist: Dist) -> dict | None:
+    """The whole optimizer state on rank 0 (a sharded optimizer gathers it there first; every rank
+    takes part), None elsewhere."""
+    if optimizer is None:
+        return None
+    if hasattr(optimizer, "consolidate_state_dict"):  # ZeroRedundancyOptimizer
+        optimizer.consolidate_state_dict(to=0)
+    return optimizer.state_dict() if dist.main else None
+
+
+def _validate(cfg: TrainConfig, models: stages.Models, run_dir: Path, dist: Dist, ema: EMA | None, step: int,
+              resolution: int) -> None:
+    """Sample the validation prompts with the EMA weights (those the stage ends with), each rank
+    its share (prompt k on rank k mod world), so that no rank waits in a collective while another
+    samples; then the live weights come back and the ranks meet once."""
+    v = cfg.validation
+    mine = list(range(dist.rank, len(v.prompts), dist.world))
+    out = run_dir / "validation" / f"step_{step:08d}"
+    with (ema.applied() if ema is not None else contextlib.nullcontext()):
+        files = stages.sample_validation(models, [v.prompts[k] for k in mine], out, resolution, v.steps,
+                                         v.guidance, numbers=mine)
+    files = [f for part in dist.gather(files) for f in part]
+    if dist.main:
+        ckpt.append_row(run_dir / "validation.jsonl", {"step": step, "prompts": list(v.prompts), "files": sorted(files)})
+    dist.barrier()
+
+
 def _checkpoint(cfg, models, run_dir, dist, emit, step, stage_i, stage_step, done, optimizer, ema, named,
                 log_sums) -> None:
     prints = dist.gather(ckpt.fingerprint([p for _, p in named]))  # every rank takes part
     log_sums = dist.sum(log_sums.clone()).cpu()
+    optimizer_state = _optimizer_state(optimizer, dist)
     if len(set(prints)) > 1:
         raise RuntimeError(f"step {step}: the ranks' weights differ (fingerprints {prints}): training diverged")
     if dist.main:
         state = {"step": step, "stage": stage_i, "stage_step": stage_step, "stage_done": done,
-                 "param_names": [n for n, _ in named], "optimizer": optimizer.state_dict() if optimizer else None,
+                 "param_names": [n for n, _ in named], "optimizer": optimizer_state,
                  "ema": ema.state_dict() if ema else None, "rng": ckpt.rng_state(), "log_sums": log_sums,
                  "lr_schedule": {"kind": cfg.stages[stage_i].lr_schedule, "lr": lr_at(cfg.stages[stage_i], max(stage_step - 1, 0))},
                  **{name: {"scaling_factor": float(models.module(name).config.scaling_factor),

@@ -111,6 +111,33 @@ def load_mutable_weights(models: Models, weights: dict[str, torch.Tensor], sourc
         models.module(prefix).load_state_dict(state, strict=True)
 
 
+# Frozen modules a stage only runs forward (the geometry codec never: positions stay float32).
+FROZEN = {"pair": ("pair.base", "albedo_vae"), "base": ("albedo_vae",)}
+
+
+def lower_frozen(kind: str, models: Models, dtype: torch.dtype):
+    """Store the frozen modules a `kind` stage runs (FROZEN, and a torch text encoder) in `dtype`
+    for the stage: under bf16 autocast they would be cast every step, and in float32 the SD-2.1
+    base alone holds 3.5 GB a GPU. Returns a function that puts the exact float32 weights back
+    (kept on the host), so that checkpoints and the bundle never hold rounded weights."""
+    modules = [models.module(name) for name in FROZEN.get(kind, ())]
+    text = getattr(models.text, "model", None)
+    if isinstance(text, nn.Module):
+        modules.append(text)
+    if dtype == torch.float32 or not modules:
+        return lambda: None
+    kept = [{k: v.detach().to("cpu", copy=True) for k, v in m.state_dict().items()} for m in modules]
+    for m in modules:
+        m.to(dtype=dtype)
+
+    def restore() -> None:
+        for m, state in zip(modules, kept):
+            m.to(dtype=torch.float32)
+            m.load_state_dict(state, strict=True)
+
+    return restore
+
+
 # -- objectives ------------------------------------------------------------------------------
 
 
@@ -259,22 +286,27 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
     from gimdiff_cli.train.cache import FrozenEncodings
 
     enc = encodings or FrozenEncodings(models.text, models.vaes)
-    seeds, t = batch["seed"], batch["timestep"].to(device)
-    res = batch["geometry"].shape[-1]
+
+    def on_device(x: torch.Tensor) -> torch.Tensor:  # non-blocking from pinned batches (data.micro_batches)
+        return x.to(device, non_blocking=True)
+
+    seeds, t = batch["seed"], on_device(batch["timestep"])
+    res = batch.get("resolution") or batch["geometry"].shape[-1]
     if kind == "vae":
-        x = batch["geometry"].to(device)
+        x = on_device(batch["geometry"])
         (eps,) = _noise(seeds, [latent_shape(models.geometry_vae, res)], device)
         return {"x": x, "eps": eps}
     if kind == "albedo_vae":
         (eps,) = _noise(seeds, [latent_shape(models.albedo_vae, res)], device)
-        return {"x": batch["albedo"].to(device), "mask": batch["geometry"][:, -1:].to(device), "eps": eps}
-    ctx = enc.context(batch["caption"])
+        return {"x": on_device(batch["albedo"]), "mask": on_device(batch["geometry"][:, -1:]), "eps": eps}
+    ctx = on_device(batch["context"]) if "context" in batch else enc.context(batch["caption"])
     keys = list(zip(batch["index"], batch["rotation"])) if "index" in batch else None  # cache keys (data.collate)
 
     def latents(name: str, eps: torch.Tensor) -> torch.Tensor:
-        vae = enc.vaes[name]
-        x = batch["geometry" if name == "geometry_vae" else "albedo"].to(device)
-        return encode(vae, enc.posterior(name, x, keys), eps)
+        if name in batch.get("posterior", {}):  # precomputed (train/latents.py): no encoder runs
+            return encode(enc.vaes[name], tuple(map(on_device, batch["posterior"][name])), eps)
+        x = on_device(batch["geometry" if name == "geometry_vae" else "albedo"])
+        return encode(enc.vaes[name], enc.posterior(name, x, keys), eps)
 
     la = latent_shape(models.albedo_vae, res)
     if kind == "base":
@@ -337,7 +369,7 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
                  seed: int = 0, geometry_encoding: str = "vae") -> Path:
     """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
     init-model (rank 0 builds it, the others wait at `barrier`)."""
-    from gimdiff_cli.models.bundle import INDEX
+    from gimdiff_cli.bundle_index import INDEX
 
     base = Path(base)
     if (base / INDEX).is_file():
@@ -354,8 +386,10 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
     return out
 
 
-def sample_validation(models: Models, prompts, out: Path, resolution: int, steps: int, guidance: float) -> list[str]:
-    """Generate one GIM per prompt (seed = its index) with the live weights: out/NN.npz and NN.png."""
+def sample_validation(models: Models, prompts, out: Path, resolution: int, steps: int, guidance: float,
+                      numbers: list[int] | None = None) -> list[str]:
+    """Generate one GIM per prompt with the weights the models hold now: out/NN.npz and NN.png,
+    NN (and the seed) the prompt's number (default: its position)."""
     from exporters import atomic_write_bytes
     from exporters.png import png_bytes
     from gimdiff_cli.generate import GenerateRequest, generate
@@ -369,7 +403,7 @@ def sample_validation(models: Models, prompts, out: Path, resolution: int, steps
                          geometry_vae=models.geometry_vae, text=models.text, scheduler_config=models.scheduler_config)
     backend = TorchBackend(bundle, str(next(models.pair.parameters()).device), torch.float32)
     files = []
-    for k, prompt in enumerate(prompts):
+    for k, prompt in zip(numbers if numbers is not None else range(len(prompts)), prompts):
         gim = generate(backend, GenerateRequest(prompt=prompt, seed=k, steps=steps, guidance=guidance,
                                                 resolution=resolution)).gims[0]
         files.append(str(save_gim(gim, Path(out) / f"{k:02d}.npz")))

@@ -46,7 +46,7 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
     prediction (as SD 1.5). `context` defaults to 48 (sd21) or 32 (sd15). The other arguments
     size the UNet (`all_cross_attention` puts cross-attention in every level; `head_width`
     channels per attention head), the VAE and the text encoder, for benchmarks that want compute
-    to dominate. `text_encoder`: a sentence-onnx folder (models/text.py) to copy in as the
+    to dominate. `text_encoder`: a sentence-onnx folder (text/encoders.py) to copy in as the
     pretrained text encoder instead of a random CLIP one (the default model's); the context width
     is then its width, and no tokenizer folder is written.
     """
@@ -58,7 +58,7 @@ def write_tiny_sd(path: str | Path, seed: int = 0, *, style: str = "sd21", conte
     path = Path(path)
     torch.manual_seed(seed)
     if text_encoder is not None:
-        from gimdiff_cli.models.sentence_text import SentenceConfig
+        from gimdiff_cli.text.sentence import SentenceConfig
 
         context = SentenceConfig.from_dict(json.loads((Path(text_encoder) / "config.json").read_text()),
                                            Path(text_encoder) / "config.json").width

@@ -3,7 +3,7 @@
 `CLIPText` is a Stable Diffusion folder's own CLIP text encoder and tokenizer (SD 1.x: CLIP
 ViT-L, 768-d; SD 2.x: OpenCLIP ViT-H, 1024-d), giving the last hidden state as SD's UNet expects.
 `SentenceText` is the embedded default model's pretrained sentence encoder (all-MiniLM-L6-v2 as an
-int8 ONNX graph, models/sentence_text.py), which runs in onnxruntime on both backends: one folder
+int8 ONNX graph, text/sentence.py), which runs in onnxruntime on both backends: one folder
 (`model.onnx`, `tokenizer.json`, `config.json` with "kind": "sentence-onnx") serves as both the
 text_encoder and the tokenizer component. `open_text_encoder` picks by that config.
 """
@@ -16,8 +16,8 @@ from typing import Protocol
 import torch
 
 from gimdiff_cli.errors import InputError
-from gimdiff_cli.models.sentence_text import KIND as SENTENCE_KIND, folder_kind as text_kind
 from gimdiff_cli.models.weights import load_weights, read_config
+from gimdiff_cli.text.sentence import KIND as SENTENCE_KIND, folder_kind as text_kind
 
 __all__ = ["SENTENCE_KIND", "CLIPText", "SentenceText", "TextEncoder", "open_text_encoder", "text_kind"]
 
@@ -44,7 +44,7 @@ class SentenceText:
     It is frozen by construction (no torch parameters); `folder` is what bundles copy."""
 
     def __init__(self, folder: Path, device: str = "cpu", dtype: torch.dtype = torch.float32) -> None:
-        from gimdiff_cli.models.sentence_text import SentenceEncoder
+        from gimdiff_cli.text.sentence import SentenceEncoder
 
         self.folder = Path(folder)
         self.encoder = SentenceEncoder(self.folder)

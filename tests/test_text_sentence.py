@@ -1,4 +1,4 @@
-"""The ONNX sentence encoder (models/sentence_text.py) and its build tool (models/export_sentence.py).
+"""The ONNX sentence encoder (text/sentence.py) and its build tool (tools/export_sentence.py).
 
 Offline: a tiny random BertModel (hidden 32, 2 layers) and a tiny WordPiece tokenizer are built
 here, exported with and without quantisation, and the encoder is checked against torch. The real
@@ -21,16 +21,15 @@ import numpy as np
 import pytest
 
 from gimdiff_cli.errors import InputError
-from gimdiff_cli.models.sentence_text import SentenceEncoder
+from gimdiff_cli.text.sentence import SentenceEncoder
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-from gimdiff_cli.models import (
-    export_sentence as ex,  # after the importorskips: it needs torch
-)
-
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))  # a maintainer tool, not part of the package
+import export_sentence as ex  # noqa: E402  (after the importorskips: it needs torch)
+
 REAL = Path(os.environ.get("GIMDIFF_SENTENCE_ENCODER", REPO / "gimdiff_cli" / "assets" / "default_model" / "text_encoder"))
 SPECIAL = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"]  # [PAD] = 0, as BERT's
 VOCAB = SPECIAL + ["a", "red", "crimson", "mug", "cup", "coffee", "green", "pine", "tree", "big", "old", "wooden",
@@ -90,7 +89,7 @@ def token_count(prompt: str, tokenizer_json: Path) -> int:
 
 
 def test_import_is_cheap():
-    code = ("import sys, gimdiff_cli.models.sentence_text; "
+    code = ("import sys, gimdiff_cli.text.sentence; "
             "print(sorted(m for m in ('torch', 'transformers', 'onnxruntime', 'tokenizers') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "[]"

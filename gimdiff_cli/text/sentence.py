@@ -2,7 +2,7 @@
 
 numpy, onnxruntime and tokenizers only (the last two imported when an encoder is opened), so the
 default model understands free-form prompts on the base install. The folder is written by
-`python -m gimdiff_cli.models.export_sentence` (from sentence-transformers/all-MiniLM-L6-v2):
+`python tools/export_sentence.py` (from sentence-transformers/all-MiniLM-L6-v2):
 
     text_encoder/
       model.onnx       BertModel: input_ids, attention_mask (B, T) int64 -> last_hidden_state (B, T, width)
@@ -146,7 +146,7 @@ class SentenceEncoder:
     def __init__(self, folder: str | os.PathLike, device: str = "cpu", threads: int | None = None) -> None:
         import onnxruntime as ort
 
-        from gimdiff_cli.runtime.onnx_backend import pick_providers, session_options
+        from gimdiff_cli.runtime.onnx_session import pick_providers, session_options
 
         self.path = Path(folder)
         if not self.path.is_dir():
