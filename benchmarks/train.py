@@ -7,7 +7,9 @@
    frozen encoders, forward, backward, AdamW, EMA) on the sample data the repository makes, logged
    in blocks of steps/4; the first block (warm-up) is left out and the best of the others is
    reported (the least disturbed by the rest of the machine, as in _common.best_of).
-2. With --default-data (a `python -m gimdiff_cli.train.default_data` folder's gims): each stage kind
+2. With --latents GIMS (the same folder): the pair stage encoding on the fly, with the exact
+   in-memory caches, and reading a `gimdiff precompute` store (train/latents.py).
+   With --default-data (a `python -m gimdiff_cli.train.default_data` folder's gims): each stage kind
    of configs/default.yaml at its batch and resolution, as the default model trains (two threads,
    the embedded model as the start bundle), with the exact caches (data.cache_mb, train/cache.py)
    and without; the rate is taken over the steps after the first epoch (when the caches are full
@@ -104,6 +106,39 @@ def default_stages(gims: Path, steps: int) -> list[list]:
     return out
 
 
+def latent_rates(gims: Path, steps: int, threads: int = 2) -> list[list]:
+    """configs/default.yaml's pair stage three ways: encoding on the fly (no caches), the exact
+    in-memory caches, and a `gimdiff precompute` store (`data.latents`); samples/s of the best
+    block after the first (warm-up) one, and the precompute's own time."""
+    from gimdiff_cli.models.default import default_model
+    from gimdiff_cli.train.config import load_config
+    from gimdiff_cli.train.latents import precompute
+    from gimdiff_cli.train.loop import train
+
+    torch.set_num_threads(threads)
+    default = REPO / "configs" / "default.yaml"
+    bundle = default_model("torch")
+    stage = next(s for s in load_config(default, [f"data.path={gims}", f"base.path={bundle}"]).stages if s.kind == "pair")
+    block = max(1, steps // 5)
+    one_stage = (f"stages=[{{kind: pair, resolution: {stage.resolution}, batch_size: {stage.batch_size}, "
+                 f"steps: {5 * block}, lr: {stage.lr}, warmup: {stage.warmup}}}]")
+    common = [f"data.path={gims}", f"base.path={bundle}", "validation=null", f"checkpoint_every={100 * block}",
+              f"log_every={block}", one_stage]
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        precompute(bundle, gims, Path(tmp) / "latents", resolution=stage.resolution, rotations=(0,), contexts=True)
+        made = time.perf_counter() - t
+        for name, extra in (("on the fly", ["data.cache_mb=0"]), ("in-memory caches", []),
+                            ("precomputed", [f"data.latents=[{Path(tmp) / 'latents'}]", "data.cache_mb=0"])):
+            run = Path(tmp) / name.replace(" ", "_")
+            train(load_config(default, [*common, "data.rotations=[0]", *extra]), run)
+            rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()][1:]
+            out.append([name, stage.resolution, stage.batch_size, f"{max(r['samples_per_s'] for r in rows):.1f}",
+                        f"{made:.0f} s" if name == "precomputed" else ""])
+    return out
+
+
 def gpu_pair(config: str, resolution: int, batch: int, steps: int, device: str, checkpointing: bool) -> dict:
     """Samples/s and peak memory of the pair stage's step at SD 2.1 size (random weights)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
@@ -180,6 +215,8 @@ def main() -> None:
     ap.add_argument("--skip-cpu", action="store_true")
     ap.add_argument("--default-data", type=Path, help="configs/default.yaml's data (runs/default/gims)")
     ap.add_argument("--default-steps", type=int, default=240, help="steps per stage kind, the first epoch included")
+    ap.add_argument("--latents", type=Path, help="configs/default.yaml's data: pair samples/s on the fly, cached, precomputed")
+    ap.add_argument("--latent-steps", type=int, default=50)
     args = ap.parse_args()
     print(f"machine: {machine()}; torch {torch.__version__}\n")
     if not args.skip_cpu:
@@ -189,6 +226,9 @@ def main() -> None:
         print("\nCPU, two threads, configs/default.yaml's stage kinds, samples/s after the first epoch:\n")
         print(table(["stage", "px", "batch", "no caches", "caches (data.cache_mb)", "speed-up"],
                     default_stages(args.default_data, args.default_steps)))
+    if args.latents:
+        print("\nCPU, two threads, configs/default.yaml's pair stage, samples/s:\n")
+        print(table(["encodings", "px", "batch", "samples/s", "precompute"], latent_rates(args.latents, args.latent_steps)))
     if args.device == "none":
         print("\nno CUDA device: the SD-size pair benchmark was not run")
         return

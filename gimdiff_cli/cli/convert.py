@@ -30,7 +30,8 @@ def _shard(ctx, param, value):
 @click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
               help="Also write a PNG: albedo atlas | textured render | clay render (one mesh only).")
 @click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview.")
-@click.option("--report", is_flag=True, help="Measure the conversion: Chamfer distance and area ratio against the source.")
+@click.option("--report", is_flag=True,
+              help="Measure the conversion: islands merged, surface covered, Chamfer distance and area ratio.")
 @click.option("--min-manual-uv", default=0.0, show_default=True, type=click.FloatRange(0, 1),
               help="Skip meshes whose hand-unwrapped area fraction is below this (the paper used 0.8).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256), help="Parallel processes (folders).")
@@ -74,6 +75,8 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
         from gimdiff_cli.convert.quality import conversion_quality
 
         q = conversion_quality(mesh, result.gim)
+        message(f"{mesh}: {r['islands_merged']} small islands merged into {r['clusters']} charts, "
+                f"{r['charts_dropped']} charts left out, {r['area_covered']:.4%} of the surface covered")
         message(f"{mesh}: Chamfer {q['chamfer_pct']:.4f} % of the diagonal, area ratio {q['area_ratio']:.4f}, "
                 f"p99 {q['p99_pct']:.3f} %")
     written(paths)

@@ -1,8 +1,10 @@
 """Batch conversion of a folder of meshes into GIMs, with a manifest.
 
 `OUTDIR/manifest.jsonl` holds one JSON row per input: source (path relative to the input folder),
-output, status (ok | skipped | error), reason, charts, hand_uv_fraction, chamfer_pct (with
---report), seconds, and captions when a captions file names the object. Rows are appended with a
+output, status (ok | skipped | error), reason, charts, hand_uv_fraction, islands_merged,
+clusters and area_covered (convert_mesh's report: small islands folded into xatlas clusters, the
+charts those became, the share of the surface the GIM holds), warnings, chamfer_pct and
+area_ratio (with --report), seconds, and captions when a captions file names the object. Rows are appended with a
 single write each as inputs finish, so an interrupted run leaves a readable manifest; a rerun
 reads it and skips every input whose row says ok and whose output exists. Outputs mirror the
 input tree (`a/chair.glb` -> `OUTDIR/a/chair.npz`) so that equal names in different folders
@@ -127,6 +129,7 @@ def convert_one(task: tuple[str, str, str, int, float, bool, int]) -> dict:
         save_gim(result.gim, out)
         r = result.report
         row.update(status="ok", output=out, charts=r["charts"], hand_uv_fraction=r["hand_uv_fraction"],
+                   islands_merged=r["islands_merged"], clusters=r["clusters"], area_covered=r["area_covered"],
                    warnings=r["warnings"] or None)
         if report:
             row.update(chamfer_pct=r["chamfer_pct"], area_ratio=r["area_ratio"])

@@ -13,6 +13,11 @@ xatlas, and xatlas's layout is charted by the same rule.
 Every chart is then mirrored when its UV triangles wind clockwise relative to the faces' own
 (outward) winding, so that the image's counter-clockwise triangles give outward normals, and
 scaled so that its area in chart units equals its 3D surface area (equal-area layout).
+
+Islands too small for the image (pipeline.py decides which, at the layout's scale) are folded
+into clusters: `island_clusters` picks those that touch another candidate chart in 3D, and
+build_charts(mesh, unwrap=...) hands their faces to xatlas together, which charts each
+connected cluster anew (section 3.3.2's xatlas path, as for faces without UVs).
 """
 
 from __future__ import annotations
@@ -44,7 +49,9 @@ class Charts:
     non-decreasing; coords: (M, 3, 2) float64 corner positions in chart units (counter-clockwise,
     area equal to the 3D area, origin arbitrary); hand: (K,) bool, True where the chart comes
     from the mesh's own UVs, False where xatlas made it; mirrored: (K,) bool; dropped: number of
-    degenerate source faces left out; hand_area_fraction: 3D area share of hand-unwrapped faces.
+    degenerate source faces left out; hand_area_fraction: 3D area share of hand-unwrapped faces
+    (of total_area); total_area: 3D area of the non-degenerate source faces (unit-box units^2),
+    including any charts that `select` left out.
     """
 
     face: np.ndarray
@@ -54,10 +61,30 @@ class Charts:
     mirrored: np.ndarray
     dropped: int
     hand_area_fraction: float
+    total_area: float
 
     @property
     def num_charts(self) -> int:
         return len(self.hand)
+
+    @property
+    def areas(self) -> np.ndarray:
+        """(K,) float64 chart areas in chart units^2, which equal their 3D areas (equal-area charts)."""
+        return np.bincount(self.chart, weights=np.abs(signed_uv_areas(self.coords)), minlength=self.num_charts)
+
+    def select(self, keep: np.ndarray) -> Charts:
+        """The charts where `keep` (K,) bool is True, renumbered 0..K'-1 in order; the others'
+        faces are left out (total_area still counts them; hand_area_fraction no longer does)."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (self.num_charts,):
+            raise ValueError(f"keep has shape {keep.shape}, want ({self.num_charts},)")
+        rows = keep[self.chart]
+        new_id = np.cumsum(keep) - 1
+        lost_hand = float(self.areas[~keep & self.hand].sum())
+        fraction = self.hand_area_fraction - (lost_hand / self.total_area if self.total_area > 0 else 0.0)
+        return Charts(face=self.face[rows], chart=new_id[self.chart[rows]].astype(np.int32),
+                      coords=self.coords[rows], hand=self.hand[keep], mirrored=self.mirrored[keep],
+                      dropped=self.dropped, hand_area_fraction=max(fraction, 0.0), total_area=self.total_area)
 
 
 def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
@@ -69,7 +96,7 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
     has_uv = keep & np.isfinite(uv_area) & (np.abs(uv_area) > MIN_UV_AREA)
     if unwrap is not None:
         has_uv &= ~unwrap
-    pos_id = _weld(mesh.corners.reshape(-1, 3), _WELD).reshape(-1, 3)
+    pos_id = welded_corners(mesh.corners)
 
     hand_faces = np.flatnonzero(has_uv)
     hand_labels = _chart_labels(pos_id[hand_faces], mesh.uv[hand_faces], mesh.material[hand_faces])
@@ -81,6 +108,13 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
     auto_faces = np.flatnonzero(keep & ~has_uv)
     if len(auto_faces):
         auto_uv = _xatlas_uvs(mesh.corners[auto_faces], pos_id[auto_faces])
+        # xatlas gives NaN UVs when all it is handed are slivers (a 94-part camera's trim): such
+        # faces carry no parameterisable area at any resolution, so they count as degenerate.
+        unusable = ~np.isfinite(auto_uv).all(axis=(1, 2))
+        if unusable.any():
+            keep[auto_faces[unusable]] = False
+            auto_faces, auto_uv = auto_faces[~unusable], auto_uv[~unusable]
+    if len(auto_faces):
         auto_labels = _chart_labels(pos_id[auto_faces], auto_uv, np.zeros(len(auto_faces), np.int32))
         parts.append((auto_faces, auto_labels, auto_uv, False))
 
@@ -95,6 +129,8 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
         n = int(labels.max()) + 1
         hand.append(np.full(n, is_hand))
         next_id += n
+    if not faces:  # nothing with area survived: the caller says so (pipeline: "no face has a non-zero area")
+        faces, charts, coords, hand = [np.zeros(0, np.int64)], [np.zeros(0, np.int32)], [np.zeros((0, 3, 2))], [np.zeros(0, bool)]
     face = np.concatenate(faces)
     chart = np.concatenate(charts).astype(np.int32)
     order = np.argsort(chart, kind="stable")
@@ -105,7 +141,48 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
         face=face, chart=chart, coords=coords, hand=np.concatenate(hand), mirrored=mirrored,
         dropped=int((~keep).sum()),
         hand_area_fraction=float(area3[has_uv].sum() / total) if total > 0 else 0.0,
+        total_area=float(total),
     )
+
+
+def island_clusters(mesh: SourceMesh, charts: Charts, small: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clusters of small hand-made islands that xatlas may fold into fewer, larger charts.
+
+    small: (K,) bool. Candidates are the small hand-made charts and every xatlas chart (clusters
+    made before, faces without UVs); candidates that share a welded 3D vertex are connected. A
+    small island is mergeable when its cluster (connected component) holds at least one other
+    chart: unwrapping the cluster as one piece can then make fewer charts. A small island that
+    touches only large hand-made islands, or nothing (a separate little part), is left alone:
+    xatlas would give it back as one chart again, and large islands keep their own UVs. What
+    counts as small is the caller's choice (pipeline.py: under a pixel and its ring).
+    Returns (cluster: (K,) int64 cluster id of every candidate, -1 for the others;
+    merge: (K,) bool, the mergeable small islands).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    small = np.asarray(small, dtype=bool) & charts.hand
+    cluster = np.full(charts.num_charts, -1, np.int64)
+    if not small.any():
+        return cluster, small
+    candidate = small | ~charts.hand
+    rows = np.flatnonzero(candidate[charts.chart])
+    # Faces 0..n-1 and welded vertices n..n+V-1 as one bipartite graph: faces sharing a vertex
+    # end up in one component without forming the (much larger) face-face adjacency.
+    _, vertex = np.unique(welded_corners(mesh.corners[charts.face[rows]]), return_inverse=True)
+    n = len(rows)
+    graph = coo_matrix((np.ones(3 * n), (np.repeat(np.arange(n), 3), n + vertex.ravel())),
+                       shape=(n + int(vertex.max()) + 1,) * 2)
+    _, component = connected_components(graph, directed=False)
+    # A chart is connected through its own shared edges, so all its faces share one component.
+    cluster[charts.chart[rows]] = component[:n]
+    members = np.bincount(cluster[candidate], minlength=int(component.max()) + 1)
+    return cluster, small & (members[np.maximum(cluster, 0)] >= 2)
+
+
+def welded_corners(corners: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) unit-box corner positions -> (F, 3) int64 ids, equal for corners at one place."""
+    return _weld(corners.reshape(-1, 3), _WELD).reshape(-1, 3)
 
 
 def triangle_areas_3d(corners: np.ndarray) -> np.ndarray:

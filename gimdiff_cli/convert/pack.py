@@ -36,6 +36,13 @@ to fine for charts hundreds of pixels wide), and raises it to y0 + bottom[c] + 1
 footprints are disjoint, so footprints of different charts keep `gap` empty pixels between
 them along x or along y, exactly as boxes do; boxes keep their rule and stay inside the image,
 but may overlap. The search starts from the box packing's scale, which it can only improve on.
+A chart that reaches no pixel centre at all (a sliver, a speck) is given the footprint of one
+seed pixel instead (pack_shapes.py), so that it never vanishes.
+
+Foreseeing the scale. Where the charts cannot fit at any scale (thousands of islands in a small
+image), `affordable_scale` estimates the scale that the larger charts can afford once the ones
+too small to hold a few pixels at it are taken out, and which those are: pipeline.py merges them
+into clusters (or, as a last resort, leaves them out).
 """
 
 from __future__ import annotations
@@ -52,6 +59,13 @@ from gimdiff_cli.errors import InputError
 SCALE_TOLERANCE = 0.005
 # Upper limit on packings per call; the search typically needs 4 to 8.
 _MAX_PACKINGS = 60
+# Share of the (R + gap)^2 square that a shape packing fills with the model footprints of
+# `affordable_scale`: 0.55 to 0.84 on the shared meshes at 256 and 768 px (median 0.69).
+PACKING_EFFICIENCY = 0.7
+
+
+class PackingError(InputError):
+    """The charts cannot fit into the image at any scale (too many for its pixels)."""
 
 
 def min_area_rotation(points: np.ndarray) -> float:
@@ -109,7 +123,7 @@ class Packing:
     | `offsets`    | (K, 2) | float64 | pixel (x, y) of the bounding-box minimum, after the turn         |
     | `turned`     | (K,)   | bool    | chart turned a quarter (its (w, h) swapped) before placement     |
     | `boxes`      | (K, 4) | int64   | reserved rectangle (x0, y0, x1, y1), half-open, margin included  |
-    | `too_small`  | (K,)   | bool    | longer side under `min_pixels` pixels: will not survive          |
+    | `too_small`  | (K,)   | bool    | longer side under `min_pixels` pixels                            |
     | `footprints` | (F, 4) | int64   | runs (chart, x, y0, y1): rows y0 .. y1 - 1 of column x reserved  |
 
     Footprint k, the union of chart k's runs (one per column it uses), is what its pixels and
@@ -173,8 +187,8 @@ def pack_charts(
     the module docstring, fits into the resolution x resolution image. The scale is within
     SCALE_TOLERANCE of one at which the packer failed, or is the upper bound itself (a single
     chart fills the image along its longer side). Charts far below a pixel still get the
-    smallest box (ceil(w s) = 1) and are flagged in `too_small`. Raises InputError (a ValueError)
-    when the charts cannot fit even at that smallest size.
+    smallest box (ceil(w s) = 1) and are flagged in `too_small`. Raises PackingError (an
+    InputError, so a ValueError) when the charts cannot fit even at that smallest size.
 
     triangles: optional (M, 3, 2) float64 corners of every chart triangle in chart units, in its
     chart's frame with the bounding-box minimum at the origin (chart k spans [0, w_k] x [0, h_k]);
@@ -206,7 +220,7 @@ def pack_charts(
     too_many = f"{num} charts cannot fit into a {resolution} x {resolution} image, even at one pixel each"
     s_hi = _scale_bound(sizes, resolution, gap, margin)
     if s_hi <= 0:
-        raise InputError(too_many)
+        raise PackingError(too_many)
     # Below this scale every box is as small as it gets, so a failure there is final.
     s_min = min(s_hi, 0.5 / longest)
     # Longest side first (shorter side breaking ties): the order is the same at every scale.
@@ -243,6 +257,54 @@ def pack_charts(
     )
 
 
+def affordable_scale(
+    areas: np.ndarray,
+    longest: np.ndarray,
+    resolution: int,
+    gap: int = 2,
+    margin: int = 1,
+    min_pixels: float = 9.0,
+    efficiency: float = PACKING_EFFICIENCY,
+) -> tuple[float, np.ndarray]:
+    """The common scale the larger charts can afford when the charts too small to hold
+    `min_pixels` pixels at it are taken out of the packing -> (s, keep: (K,) bool).
+
+    areas: (K,) chart areas in chart units^2; longest: (K,) longer bounding-box side of each, in
+    chart units. Used where `pack_charts` cannot fit all charts (or to foresee its scale): chart
+    k at scale s is taken to cost (sqrt(A_k) s + c)^2 pixels, c = 1 + 2 margin + gap (its pixels
+    grown by the rings and the gap, as in the shape bound of `_scale_bound`), and a packing to
+    fill `efficiency` of the (R + gap)^2 square. With the n largest charts (by area; ties by
+    index), s_n solves sum (sqrt(A) s + c)^2 = efficiency (R + gap)^2 and is capped so that the
+    longest of them fits the image; s_n falls as n grows. The answer is the largest n at which
+    the n-th chart still holds min_pixels (A_n s_n^2 >= min_pixels), and keep marks those n
+    charts. Always keeps at least the largest chart. Everything is one pass over cumulative sums.
+    """
+    areas = np.asarray(areas, dtype=np.float64)
+    longest = np.asarray(longest, dtype=np.float64)
+    if areas.ndim != 1 or longest.shape != areas.shape or len(areas) == 0:
+        raise ValueError(f"areas have shape {areas.shape} and longest {longest.shape}, want (K,) each, K >= 1")
+    if not (0 < efficiency <= 1):
+        raise ValueError(f"efficiency is {efficiency}, want 0 < efficiency <= 1")
+    order = np.argsort(-areas, kind="stable")
+    c = 1 + 2 * margin + gap
+    n = np.arange(1, len(areas) + 1, dtype=np.float64)
+    a = np.cumsum(areas[order])
+    b = 2 * c * np.cumsum(np.sqrt(areas[order]))
+    c0 = n * c * c - efficiency * float(resolution + gap) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # The positive root of a s^2 + b s + c0 = 0 in the form that stays exact for a -> 0.
+        by_area = np.where(c0 < 0, 2 * -c0 / (b + np.sqrt(b * b - 4 * a * c0)), 0.0)
+        by_side = (resolution - 1 - 2 * margin) / np.maximum.accumulate(longest[order])
+    scale = np.minimum(by_area, by_side)
+    # True up to some n and false beyond (s_n and A_n both fall), up to rounding at the switch:
+    # the last n that holds is the answer.
+    holds = areas[order] * scale**2 >= min_pixels
+    count = int(np.flatnonzero(holds)[-1]) + 1 if holds.any() else 1
+    keep = np.zeros(len(areas), bool)
+    keep[order[:count]] = True
+    return float(scale[count - 1]), keep
+
+
 def _largest_scale(
     pack, s_hi: float, s_min: float, side: int, too_many: str, start: tuple | None = None
 ) -> tuple[float, tuple]:
@@ -265,7 +327,7 @@ def _largest_scale(
             break
         if lo == 0:
             if s <= s_min:
-                raise InputError(too_many)
+                raise PackingError(too_many)
             # Nothing fits yet. The packed height grows about linearly with the scale, plus a
             # constant from the fixed pixels of every box, so shrinking in proportion overshoots
             # a little: shrink by the tolerance more. Where that constant dominates, the height

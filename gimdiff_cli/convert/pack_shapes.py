@@ -1,6 +1,12 @@
 """Shape-aware chart packing: each chart as per-column occupancy profiles at a trial scale,
 placed by a skyline scan over all offsets at once (used by pack.py's `pack_charts` when it is
 given the charts' triangles). Pixel and box conventions are pack.py's.
+
+A chart that reaches no pixel centre at all at the trial scale (a sliver, or a chart far under a
+pixel) would get an empty footprint and vanish from the image. It is given a seed instead: the
+pixel centre nearest to the centroid of its largest triangle, which lies in its box, and the
+footprint of that one pixel (grown by the rings as any other), so that the pipeline can place a
+pixel of the chart there (pipeline.py, `_seed_empty_charts`).
 """
 
 from __future__ import annotations
@@ -25,12 +31,15 @@ class Shapes:
 
     corners[o]: (8, M) rows x0, x1, x2, y0, y1 (corner y2 is not needed) and the slopes dy/dx of
     the edges 0-2, 0-1, 1-2 (0 where vertical; scaling leaves them alone), one contiguous row
-    each for fast gathers; chart: (M,) int64; areas: (K,) chart areas in chart units squared.
+    each for fast gathers; chart: (M,) int64; areas: (K,) chart areas in chart units squared;
+    seeds[o]: (2, K) x, y of the centroid of each chart's largest triangle (ties: the first) in
+    the same frame, NaN for a chart without triangles.
     """
 
     corners: tuple[np.ndarray, np.ndarray]
     chart: np.ndarray
     areas: np.ndarray
+    seeds: tuple[np.ndarray, np.ndarray]
 
     @staticmethod
     def build(triangles: np.ndarray, chart_of_triangle: np.ndarray, sizes: np.ndarray) -> Shapes:
@@ -58,16 +67,21 @@ class Shapes:
         u, v = np.clip(u, 0, w), np.clip(v, 0, h)
         cross = (u[:, 1] - u[:, 0]) * (v[:, 2] - v[:, 0]) - (v[:, 1] - v[:, 0]) * (u[:, 2] - u[:, 0])
         areas = np.bincount(chart, 0.5 * np.abs(cross), minlength=len(sizes))
-        corners = []
+        by_size = np.lexsort((-np.abs(cross), chart))  # stable: the first of equal triangles leads
+        lead = by_size[np.r_[True, chart[by_size][1:] != chart[by_size][:-1]]] if len(chart) else by_size
+        corners, seeds = [], []
         # Rows run down while v runs up (the pipeline's mapping): as given (u, h - v); turned,
         # the quarter turn (u, v) -> (h - v, u) and then the same flip: (h - v, w - u).
         for x, y in ((u, h - v), (h - v, w - u)):
+            seed = np.full((2, len(sizes)), np.nan)
+            seed[:, chart[lead]] = x[lead].mean(axis=1), y[lead].mean(axis=1)
+            seeds.append(seed)
             order = np.argsort(x, axis=1)
             x, y = np.take_along_axis(x, order, axis=1).T, np.take_along_axis(y, order, axis=1).T
             dx, dy = x[[2, 1, 2]] - x[[0, 0, 1]], y[[2, 1, 2]] - y[[0, 0, 1]]
             slope = np.divide(dy, dx, out=np.zeros_like(dy), where=dx > 0)
             corners.append(np.ascontiguousarray(np.concatenate([x, y[:2], slope])))
-        return Shapes(corners=tuple(corners), chart=chart, areas=areas)
+        return Shapes(corners=tuple(corners), chart=chart, areas=areas, seeds=tuple(seeds))
 
 
 def ramp(counts: np.ndarray) -> np.ndarray:
@@ -89,6 +103,8 @@ def _profiles(
       rings along x and y (a ring reaches the 8-neighbours of the pixels before it);
     * top, bot: the footprint grown by `gap` on the far sides (columns to the right, rows below),
       which the skyline keeps disjoint: then any two footprints are more than gap apart.
+
+    A chart with no centre in any column gets its seed centre (module docstring) instead.
 
     Empty columns keep top within margin + gap of `empty` and bot of -`empty` (so top > bot).
     Returns (foot_top, foot_bot, top, bot).
@@ -124,6 +140,12 @@ def _profiles(
     foot_bot = np.full(int(length.sum()), -empty, dtype=np.int64)
     np.minimum.at(foot_top, flat, np.take(row0, keep).astype(np.int64))
     np.maximum.at(foot_bot, flat, np.take(row1, keep).astype(np.int64))
+    reached = np.zeros(len(length), bool)
+    reached[shapes.chart[np.take(tri, keep)]] = True
+    bare = np.flatnonzero(~reached & np.isfinite(shapes.seeds[o][0]))
+    if len(bare):  # the seed centre lies within the chart's box, so within its columns
+        col_seed, row_seed = np.floor(margin + s * shapes.seeds[o][:, bare] + 0.5).astype(np.int64)
+        foot_top[start[bare] + col_seed] = foot_bot[start[bare] + col_seed] = row_seed
     # Rings: centres are in columns margin .. width - 1 - margin of the box, so the sideways
     # growth stays inside each chart's own columns; empty columns stay far beyond any row.
     foot_top = _shifted(foot_top, range(-margin, margin + 1), np.minimum) - margin
@@ -178,7 +200,7 @@ def pack_profiles(
         np.minimum.at(first, k, idx - start[k])
         np.maximum.at(last, k, idx - start[k] + 1)
         np.maximum.at(peak, k, bot[idx])
-        first[last < 0] = -1  # charts with no pixel centre at all
+        first[last < 0] = -1  # charts without triangles: every other one has a centre or a seed
         profiles.append((top.astype(dtype), bot.astype(dtype), foot_top, foot_bot, start, length))
         # Python ints per chart: numpy scalars are slow in the loop below.
         meta.append(np.stack([side - length + 1, first, last, start + first, peak], axis=1).tolist())
