@@ -46,6 +46,7 @@ def write_sd_folder(path: Path, unet: dict, vae: dict, text: dict, seed: int = 0
     trailing spacing) and the library's tiny CLIP tokenizer; returns `path`."""
     from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
+    from transformers.utils import logging as hf_logging
 
     from gimdiff_cli.train.tiny_base import write_tiny_tokenizer
 
@@ -56,6 +57,7 @@ def write_sd_folder(path: Path, unet: dict, vae: dict, text: dict, seed: int = 0
                   set_alpha_to_one=False, prediction_type="v_prediction", rescale_betas_zero_snr=True,
                   timestep_spacing="trailing").save_pretrained(path / "scheduler")
     write_tiny_tokenizer(path / "tokenizer")
+    hf_logging.disable_progress_bar()  # a table, not progress bars, on stdout
     CLIPTextModel(CLIPTextConfig(**{**text, "bos_token_id": 0, "eos_token_id": 1, "pad_token_id": 1})
                   ).save_pretrained(path / "text_encoder")
     (path / "model_index.json").write_text(json.dumps({

@@ -24,6 +24,8 @@ stages:
   - {kind: base,       resolution: 64, batch_size: 32, steps: 2500, lr: 5.0e-4, warmup: 100, lr_schedule: cosine}
   # The method: frozen base, geometry branch + exchange layers, loss on both streams.
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 6000, lr: 5.0e-4, warmup: 200, lr_schedule: cosine}
+  # A second pair cycle, warm-restarted lower: the first one's loss was still falling at its end (issue 14).
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 4000, lr: 2.5e-4, warmup: 100, lr_schedule: cosine}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}

@@ -35,5 +35,7 @@ def read_index(path: str | os.PathLike) -> dict:
 
 def bundle_settings(index: dict) -> dict:
     """An index without what each writer sets itself (format, version, backend, creator,
-    component folders): the settings a derived bundle carries over."""
-    return {k: v for k, v in index.items() if k not in ("format", "format_version", "backend", "created_by", "components")}
+    component folders) or what describes only these weights (the model card, whose files a derived
+    bundle does not copy): the settings a derived bundle carries over."""
+    return {k: v for k, v in index.items()
+            if k not in ("format", "format_version", "backend", "created_by", "components", "model_card")}

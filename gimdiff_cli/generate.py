@@ -2,7 +2,17 @@
 
 prompt -> text context (uncond and cond) -> sampler over the guided model pair -> both latents
 -> VAE decoders -> mask threshold -> model space -> Cartesian positions -> GeometryImage, one per
-sample. Meshing and export happen in the caller (mesh/, exporters/).
+sample. Meshing and export happen in the caller (mesh/, exporters/; gimdiff_cli/api.py).
+
+One sampler batch may hold several prompts, each with its own seed and negative prompt
+(`GenerateRequest.batch`). Every prompt's rows are made exactly as a request for that prompt
+alone would make them: its text is encoded on its own (`[text] * num_samples`, as the
+single-prompt path does, so that nothing can depend on the other prompts, such as the padding to
+the longest or the activation scales of a dynamically quantised encoder) and its noise is drawn
+from its own seed. The networks treat the rows of a batch independently, so a batched prompt
+comes out as it would alone: bit for bit on onnxruntime's CPU provider (tests/test_api.py,
+tests/test_generate_batch.py); a backend whose kernels change with the batch size can differ by
+float32 rounding (torch on the CPU: positions within 9e-7, docs/api.md).
 """
 
 from __future__ import annotations
@@ -15,15 +25,25 @@ import numpy as np
 
 from gimdiff_cli.gim import GeometryImage, from_model_space
 from gimdiff_cli.sampling import SAMPLERS, guided, sampling_schedule, with_geometry_prediction
+from gimdiff_cli.sampling.guidance import _cat
 
 MASK_THRESHOLD = 0.0  # the mask channel is trained towards +1 inside charts and -1 outside
 
 
+@dataclass(frozen=True)
+class Prompt:
+    """One prompt of a sampler batch: its text, the seed of its starting noise, its negative prompt."""
+
+    text: str
+    seed: int = 0
+    negative: str = ""
+
+
 @dataclass
 class GenerateRequest:
-    prompt: str
+    prompt: str = ""
     negative: str = ""
-    num_samples: int = 1
+    num_samples: int = 1  # samples per prompt, all drawn from the prompt's one seed
     seed: int = 0
     steps: int | None = None
     guidance: float | None = None
@@ -33,6 +53,13 @@ class GenerateRequest:
     sampler: str | None = None
     style: object = None  # (1, 1, D) IP-Adapter image embeddings from backend.attach_style, or None
     min_chart_pixels: int | None = None  # drop charts under this many pixels; None: the bundle's default, else 0 (keep all)
+    # Several prompts in one sampler batch, num_samples rows each; when given, prompt, negative and
+    # seed above are not used.
+    batch: tuple[Prompt, ...] = ()
+
+    def prompts(self) -> list[Prompt]:
+        """The prompts of the batch, in order: `batch`, or the one prompt of the fields above."""
+        return list(self.batch) or [Prompt(self.prompt, self.seed, self.negative)]
 
 
 @dataclass
@@ -42,7 +69,9 @@ class GenerateResult:
 
 
 def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None] | None = None) -> GenerateResult:
-    """Sample `req.num_samples` GIMs in one batch from `backend` (runtime/__init__.py)."""
+    """Sample `req.num_samples` GIMs per prompt of `req.prompts()` in one batch from `backend`
+    (runtime/__init__.py) -> GIMs prompt-major (prompt 0's samples, then prompt 1's, ...).
+    progress(step, steps) after each sampler step."""
     defaults = backend.settings.get("defaults", {})
     steps = req.steps or defaults.get("steps", 25)
     scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
@@ -55,8 +84,9 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
         raise ValueError(f"resolution {resolution} is not a multiple of the VAE factor {factor}")
     timings = {}
     t0 = time.perf_counter()
-    b = req.num_samples
-    context = (backend.encode_text([req.negative] * b), backend.encode_text([req.prompt] * b))
+    items, n = req.prompts(), req.num_samples
+    b = n * len(items)
+    context = (_encode(backend, [p.negative for p in items], n), _encode(backend, [p.text for p in items], n))
     if req.style is not None:  # the unconditional half sees no image, as diffusers' IP-Adapter pipelines do
         image = req.style.repeat(b, 1, 1)
         context = ((context[0], image * 0), (context[1], image))
@@ -66,7 +96,8 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     schedule, _ = sampling_schedule(backend.scheduler_config)  # clean last step, trailing for zero SNR
     timesteps = schedule.sampling_timesteps(steps)
     channels = backend.albedo_channels + backend.geometry_channels
-    x = backend.initial_noise((b, channels, resolution // factor, resolution // factor), req.seed)
+    x = _concat([backend.initial_noise((n, channels, resolution // factor, resolution // factor), p.seed)
+                 for p in items])
     # A patch-codec geometry stream predicts x0; the sampler and guidance see the schedule's type.
     pair = with_geometry_prediction(backend.pair, schedule, backend.albedo_channels,
                                     backend.settings.get("latents", {}).get("geometry_prediction"))
@@ -81,12 +112,23 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     timings["decode"] = time.perf_counter() - t0
     azimuth = backend.settings.get("geometry", {}).get("azimuth", "cossin")
     min_pixels = req.min_chart_pixels if req.min_chart_pixels is not None else int(defaults.get("min_chart_pixels", 0))
-    gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels, meta={"source": "gimdiff generate", "prompt": req.prompt,
-                                                           "negative": req.negative, "seed": req.seed, "sample": k,
-                                                           "steps": steps, "guidance": scale,
-                                                           "geometry_guidance": scale if geometry_scale is None else geometry_scale})
+    common = {"steps": steps, "guidance": scale,
+              "geometry_guidance": scale if geometry_scale is None else geometry_scale}
+    gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels,
+                   meta={"source": "gimdiff generate", "prompt": items[k // n].text, "negative": items[k // n].negative,
+                         "seed": items[k // n].seed, "sample": k % n, **common})
             for k in range(b)]
     return GenerateResult(gims=gims, timings=timings)
+
+
+def _encode(backend, texts: list[str], n: int):
+    """Each text encoded on its own, n rows of it -> (len(texts) n, tokens, D) context (module docstring)."""
+    return _concat([backend.encode_text([text] * n) for text in texts])
+
+
+def _concat(parts: list):
+    """Batch-axis concatenation of backend arrays; one part is returned as it is."""
+    return parts[0] if len(parts) == 1 else _cat(parts, axis=0)
 
 
 def to_gim(albedo: np.ndarray, geometry: np.ndarray, azimuth: str, meta: dict, min_chart_pixels: int = 0) -> GeometryImage:

@@ -180,3 +180,4 @@ def test_generate_takes_smooth_from_the_bundle_unless_given(tmp_path, monkeypatc
         out = runner.invoke(main, ["generate", "a red mug", "-o", str(tmp_path / "m.glb"), "--steps", "2", *extra])
         assert out.exit_code == 0, out.output
     assert seen == [3, 0, 1]
+

@@ -16,7 +16,8 @@ from scipy.spatial import cKDTree
 
 from conftest import SHARED_MESHES
 from gimdiff_cli.convert.albedo import sample_albedo
-from gimdiff_cli.convert.load import linear_to_srgb, load_mesh
+from gimdiff_cli.convert.load import load_mesh
+from gimdiff_cli.convert.source import linear_to_srgb
 from gimdiff_cli.convert.pipeline import convert_mesh
 from gimdiff_cli.errors import InputError
 
@@ -257,7 +258,7 @@ def test_color_0_multiplies_texture_and_factor(tmp_path, factor, want):
 def test_color_0_times_a_texture_quadrant(tmp_path):
     grey = np.full((4, 3), 0.5, np.float32)  # linear 0.5 halves each linear channel
     g = textured_quad(uv=QUAD_UV * 0.5, texture=quadrant_png(), extra_attributes={"COLOR_0": (grey, FLOAT, False)})
-    from gimdiff_cli.convert.load import srgb_to_linear
+    from gimdiff_cli.convert.source import srgb_to_linear
     want = srgb8(0.5 * srgb_to_linear(np.array(QUADRANTS["top_left"]) / 255))
     assert_colour(albedo_of(g.write(tmp_path / "g.glb")), want)
 

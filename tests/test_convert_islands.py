@@ -184,7 +184,7 @@ def test_island_clusters_join_only_small_neighbours():
     faces += [[12, 13, 14], [12, 14, 15]]
     uv += [[0.8, 0.5], [0.9, 0.5], [0.9, 0.6], [0.8, 0.6]]
     mesh_t = textured(corners, faces, uv)
-    from gimdiff_cli.convert.load import SourceMesh
+    from gimdiff_cli.convert.source import SourceMesh
 
     mesh = SourceMesh(corners=mesh_t.vertices[mesh_t.faces], uv=np.asarray(uv)[mesh_t.faces],
                       material=np.zeros(8, np.int32), materials=[], colors=None,

@@ -1,5 +1,6 @@
 """The default model's machinery: a base with the shipped sentence encoder trains, ships as one
-folder with a torch and an ONNX form sharing that encoder, and both forms generate the same GIM.
+folder with a torch and an ONNX form sharing that encoder and carrying the same model card, and
+both forms generate the same GIM.
 
 Runs on the tiny sample set (train/sample_data.py) with a few steps per stage: what is tested
 is the plumbing (sentence encoder in bundles, float16 storage, the shared folder), not quality;
@@ -74,6 +75,18 @@ def test_both_forms_share_one_encoder_and_store_float16(shipped):
     graph = onnx.load(str(out / "onnx" / "pair" / "model.onnx")).graph
     big = [i for i in graph.initializer if np.prod(i.dims) >= 16]
     assert big and all(i.data_type == onnx.TensorProto.FLOAT16 for i in big)
+
+
+def test_ship_writes_the_model_card_into_both_forms(shipped):
+    from gimdiff_cli.model_card import prompt_warning, read_card, sentence_embedder
+
+    out = shipped["ship"]
+    cards = [read_card(out / form) for form in ("torch", "onnx")]
+    assert cards[0].data == cards[1].data and all(card.check is not None for card in cards)
+    assert cards[0].data["training"]["objects"] == 8 and cards[0].data["categories"] == []  # no synth records
+    assert cards[0].data["defaults"] == json.loads((out / "onnx" / "gimdiff_bundle.json").read_text())["defaults"]
+    line = prompt_warning(cards[1], sentence_embedder(out / "text_encoder"), "a fire-breathing dragon")
+    assert line is not None and '(it knows e.g. "' in line
 
 
 def test_torch_and_onnx_forms_generate_the_same_object(shipped, tmp_path):

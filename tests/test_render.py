@@ -343,7 +343,8 @@ def test_texture_coordinates_have_their_origin_at_the_bottom_left():
 
 @pytest.mark.parametrize("suffix", [".ply", ".glb"])
 def test_a_mesh_files_vertex_colours_show_through_soup_from_source(tmp_path, suffix):
-    from gimdiff_cli.convert.load import linear_to_srgb, load_mesh
+    from gimdiff_cli.convert.load import load_mesh
+    from gimdiff_cli.convert.source import linear_to_srgb
 
     stored = np.array([30, 140, 220])
     b = trimesh.creation.box()

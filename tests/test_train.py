@@ -239,7 +239,7 @@ def test_cached_encodings_are_exactly_fresh_single_encodings(sample, models):
 
 def test_cache_plan_takes_only_what_fits_whole_and_is_read_again(models):
     from gimdiff_cli.train.cache import plan
-    from gimdiff_cli.train.stages import latent_shape
+    from gimdiff_cli.models.geometry_vae import latent_shape
 
     vaes = {"albedo_vae": models.albedo_vae, "geometry_vae": models.geometry_vae}
     many = {f"caption {k}" for k in range(1000)}

@@ -22,6 +22,7 @@ COMMANDS = {
     "generate": "gimdiff_cli.cli.generate:generate",
     "info": "gimdiff_cli.cli.info:info",
     "init-model": "gimdiff_cli.cli.init_model:init_model",
+    "plot": "gimdiff_cli.cli.plot:plot",
     "precompute": "gimdiff_cli.cli.precompute:precompute",
     "render": "gimdiff_cli.cli.render:render",
     "synth": "gimdiff_cli.cli.synth:synth",

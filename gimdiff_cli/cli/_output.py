@@ -19,23 +19,31 @@ def written(paths: list[Path] | list[str]) -> None:
         click.echo(os.fspath(p))
 
 
-def output_suffix(allowed: tuple[str, ...]):
-    """A click callback that rejects an output path whose suffix is not one of `allowed`."""
+# The value of an output option that may be given without a path (`generate --preview`): the
+# file then goes next to the mesh, with its stem.
+BESIDE = ""
+
+
+def output_suffix(allowed: tuple[str, ...], beside: bool = False):
+    """A click callback that rejects an output path whose suffix is not one of `allowed`
+    (`beside`: an option that may come without a path lets BESIDE through)."""
 
     def check(ctx: click.Context, param: click.Parameter, value):
-        if value is not None and Path(value).suffix.lower() not in allowed:
+        if value is not None and not (beside and value == BESIDE) and Path(value).suffix.lower() not in allowed:
             raise click.BadParameter(f"{value}: want a file ending in {' or '.join(allowed)}")
         return value
 
     return check
 
 
-def mesh_options(command=None, smooth_default: int | None = 0):
+def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: bool = False):
     """The options every command that writes a mesh shares: parts, stitching, normals, budget,
     smoothing, the jump guard and the preview picture. Read them back with `mesh_settings`.
-    `smooth_default` None leaves --smooth unset unless given (generate takes the bundle's)."""
+    `smooth_default` None leaves --smooth unset unless given (generate takes the bundle's);
+    `preview_beside` lets --preview come without a path (the value is then BESIDE)."""
     if command is None:
-        return lambda f: mesh_options(f, smooth_default)
+        return lambda f: mesh_options(f, smooth_default, preview_beside)
+    beside = {"is_flag": False, "flag_value": BESIDE, "metavar": "[PNG]"} if preview_beside else {}
     smooth_help = "Smooth positions within each chart for N iterations before triangulating (0 = off; docs/mesh.md)"
     smooth_help += "." if smooth_default is not None else "; default: the model's, else 0."
     options = [
@@ -50,8 +58,10 @@ def mesh_options(command=None, smooth_default: int | None = 0):
         click.option("--max-edge-ratio", default=16.0,  # mesh.triangulate.DEFAULT_MAX_EDGE_RATIO (a test checks)
                      show_default=True, type=click.FloatRange(0, None), metavar="K",
                      help="Drop faces with an edge over K times the chart's median pixel spacing (jumps; 0 = off)."),
-        click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",)),
-                     help="Also write a PNG: albedo atlas | textured render | clay render."),
+        click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",), preview_beside),
+                     **beside,
+                     help="Also write a PNG: albedo atlas | textured render | clay render"
+                          + ("; without PNG: next to each mesh, with its stem." if preview_beside else ".")),
         click.option("--explode", default=0.0, type=click.FloatRange(0, 10), help="Add an exploded view to --preview."),
     ]
     for option in reversed(options):

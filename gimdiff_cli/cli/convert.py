@@ -7,19 +7,7 @@ from pathlib import Path
 
 import click
 
-from gimdiff_cli.cli._output import message, output_suffix, written
-
-
-def _shard(ctx, param, value):
-    if value is None:
-        return (0, 1)
-    try:
-        index, count = (int(x) for x in value.split("/"))
-    except ValueError:
-        raise click.BadParameter(f"{value}: want I/N, e.g. 3/16") from None
-    if count < 1 or not 0 <= index < count:
-        raise click.BadParameter(f"{value}: want 0 <= I < N")
-    return (index, count)
+from gimdiff_cli.cli._output import message, output_suffix, parse_shard, written
 
 
 @click.command()
@@ -35,7 +23,7 @@ def _shard(ctx, param, value):
 @click.option("--min-manual-uv", default=0.0, show_default=True, type=click.FloatRange(0, 1),
               help="Skip meshes whose hand-unwrapped area fraction is below this (the paper used 0.8).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 256), help="Parallel processes (folders).")
-@click.option("--shard", default=None, callback=_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
+@click.option("--shard", default=None, callback=parse_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
 @click.option("--captions", type=click.Path(exists=True, dir_okay=False),
               help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
 @click.option("--chart-gap", default=2, show_default=True, type=click.IntRange(1, 64),
@@ -55,30 +43,23 @@ def convert(mesh, output, resolution, preview, explode, report, min_manual_uv, w
 
 
 def _convert_file(mesh, output, resolution, preview, explode, report, min_manual_uv, gap) -> None:
-    from exporters import atomic_write_bytes
-    from exporters.png import png_bytes
-    from gimdiff_cli.convert.pipeline import convert_mesh
-    from gimdiff_cli.gim import save_gim
-    from gimdiff_cli.preview import gim_figure
+    from gimdiff_cli.api import convert_mesh, save_gim, save_preview
 
     start = time.perf_counter()
-    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv, gap=gap)
+    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv, chart_gap=gap, measure=report)
     r = result.report
     for w in r["warnings"]:
         message(f"warning: {w}")
     paths = [save_gim(result.gim, output)]
     if preview:
-        paths.append(atomic_write_bytes(preview, png_bytes(gim_figure(result.gim, explode=explode))))
+        paths.append(save_preview(result.gim, preview, explode=explode))
     message(f"{mesh}: {r['charts']} charts ({r['charts_mirrored']} mirrored, {r['charts_xatlas']} from xatlas), "
             f"hand UVs {r['hand_uv_fraction']:.0%}, coverage {r['coverage']:.0%}, {time.perf_counter() - start:.2f} s")
     if report:
-        from gimdiff_cli.convert.quality import conversion_quality
-
-        q = conversion_quality(mesh, result.gim)
         message(f"{mesh}: {r['islands_merged']} small islands merged into {r['clusters']} charts, "
                 f"{r['charts_dropped']} charts left out, {r['area_covered']:.4%} of the surface covered")
-        message(f"{mesh}: Chamfer {q['chamfer_pct']:.4f} % of the diagonal, area ratio {q['area_ratio']:.4f}, "
-                f"p99 {q['p99_pct']:.3f} %")
+        message(f"{mesh}: Chamfer {r['chamfer_pct']:.4f} % of the diagonal, area ratio {r['area_ratio']:.4f}, "
+                f"p99 {r['p99_pct']:.3f} %")
     written(paths)
 
 

@@ -17,24 +17,18 @@ from gimdiff_cli.cli._output import mesh_options, mesh_settings, message, output
 @mesh_options
 def extract(gim_path: str, output: str, **options) -> None:
     """Triangulate a geometry image (.npz) into a mesh with one part per chart."""
-    from exporters import export_mesh
+    from gimdiff_cli.api import MeshOptions, export, extract as extract_gim, load_gim, save_preview
     from gimdiff_cli.errors import InputError
-    from gimdiff_cli.gim import load_gim
-    from gimdiff_cli.mesh import extract_mesh
 
     start = time.perf_counter()
     gim = load_gim(gim_path)
     settings, preview, explode = mesh_settings(options)
-    mesh = extract_mesh(gim, **settings)
+    mesh = extract_gim(gim, MeshOptions(**settings))
     if not mesh.parts:
         raise InputError(f"{gim_path}: no surface: no 2x2 block of valid pixels within one chart")
-    paths = export_mesh(mesh, output)
+    paths = export(mesh, output)
     if preview:
-        from exporters import atomic_write_bytes
-        from exporters.png import png_bytes
-        from gimdiff_cli.preview import gim_figure
-
-        paths.append(atomic_write_bytes(preview, png_bytes(gim_figure(gim, explode=explode, mesh=mesh))))
+        paths.append(save_preview(gim, preview, mesh=mesh, explode=explode))
     message(f"{len(mesh.parts)} parts, {mesh.num_vertices:,} vertices, {mesh.num_faces:,} faces "
             f"-> {output} ({time.perf_counter() - start:.2f} s)")
     written(paths)

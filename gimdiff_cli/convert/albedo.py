@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gimdiff_cli.convert.load import SourceMesh, linear_to_srgb, srgb_to_linear
+from gimdiff_cli.convert.source import SourceMesh, linear_to_srgb, srgb_to_linear
 from gimdiff_cli.mesh.texture import sample_texture
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gimdiff_cli.convert.load import SourceMesh
+from gimdiff_cli.convert.source import MIN_FACE_AREA, SourceMesh, triangle_areas_3d
 
 # Unit-box positions are welded on a 2^-20 grid (~1e-6): exact duplicates always agree, and a
 # seam's two sides are never closer than this in any real mesh.
@@ -37,8 +37,6 @@ MIN_UV_AREA = 1e-12
 # A chart stretched by more than 4x (relative to itself) over this share of its area is split
 # into bands of similar stretch.
 _NONUNIFORM = 0.1
-# 3D faces smaller than this (unit box, squared) are degenerate and dropped.
-MIN_FACE_AREA = 1e-14
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,11 +181,6 @@ def island_clusters(mesh: SourceMesh, charts: Charts, small: np.ndarray) -> tupl
 def welded_corners(corners: np.ndarray) -> np.ndarray:
     """(F, 3, 3) unit-box corner positions -> (F, 3) int64 ids, equal for corners at one place."""
     return _weld(corners.reshape(-1, 3), _WELD).reshape(-1, 3)
-
-
-def triangle_areas_3d(corners: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) -> (F,) triangle areas."""
-    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
 
 
 def signed_uv_areas(uv: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from gimdiff_cli.convert.load import MAX_FACES, Material, Part, clean_colors, clean_uv, decode_rgb, reason
+from gimdiff_cli.convert.source import MAX_FACES, Material, Part, clean_colors, clean_uv, decode_rgb, reason
 from gimdiff_cli.errors import InputError
 
 # Extensions read here, or safe to ignore for positions and base colour (other material models

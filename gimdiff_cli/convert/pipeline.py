@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from gimdiff_cli.convert.albedo import sample_albedo
-from gimdiff_cli.convert.charts import Charts, build_charts, island_clusters, triangle_areas_3d
-from gimdiff_cli.convert.load import SourceMesh, load_mesh
+from gimdiff_cli.convert.charts import Charts, build_charts, island_clusters
+from gimdiff_cli.convert.load import load_mesh
+from gimdiff_cli.convert.source import SourceMesh, triangle_areas_3d
 from gimdiff_cli.convert.pack import (PACKING_EFFICIENCY, Packing, PackingError, affordable_scale,
                                       min_area_rotation, pack_charts, rotate)
 from gimdiff_cli.convert.raster import Raster, extend_boundary, rasterize_triangles

@@ -4,14 +4,20 @@
       text_encoder/     the sentence encoder (all-MiniLM-L6-v2, int8 ONNX), shared by both forms
       torch/            a torch bundle: weights stored as float16 safetensors, loaded as float32
       onnx/             an ONNX bundle of the same weights: float16 initialisers, float32 arithmetic
+      */model_card.json the model card of each form (gimdiff_cli/model_card.py): categories, colours,
+      */model_card.npy  defaults, and the prompt check's caption prototypes
 
 Both bundles name `../text_encoder` as their text_encoder and tokenizer components, so the
 encoder (most of the size) is stored once. The two forms hold bit-identical weights (float16
 values), so they generate the same objects up to float32 rounding.
 
     python -m gimdiff_cli.models.default RUN_DIR/model [--out gimdiff_cli/assets/default_model]
+        [--data GIMS_DIR] [--synth-captions captions.jsonl] [--card-only]
 
-makes the folder from a trained torch bundle (`gimdiff train configs/default.yaml`).
+makes the folder from a trained torch bundle (`gimdiff train configs/default.yaml`). The card is made
+from the data the run trained on (RUN_DIR/config.json's data.path, or --data) and, for categories and
+colours, synth's captions.jsonl (default: default_data's layout, DATA/../synth/captions.jsonl).
+`--card-only` rewrites only the cards of an existing folder, leaving its weights as they are.
 """
 
 from __future__ import annotations
@@ -25,9 +31,16 @@ from pathlib import Path
 
 from exporters.atomic import replace_folder
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.jsonfile import read_json_object
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "default_model"
 SHARED_TEXT = "../text_encoder"
+FORMS = ("torch", "onnx")
+# What the model card says of the model (gimdiff_cli/model_card.py, docs/bundle.md).
+NAME = "gimdiff default model"
+DESCRIPTION = ("A small text-to-3D model trained from scratch on this project's procedural objects "
+               "(gimdiff synth): it knows the categories below, in the colours below, and little else.")
+DOCUMENTATION = "docs/default-model.md (what it is, how it was made, how well it does)"
 
 
 def default_model(backend: str = "auto", root: Path = ASSETS) -> Path:
@@ -54,10 +67,12 @@ def _share_text_encoder(bundle: Path, shared: Path) -> None:
 
 
 def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=print,
-         defaults: dict | None = None) -> Path:
-    """A trained torch bundle (with a sentence-onnx text encoder) -> the default-model folder.
-    `defaults` overrides the bundle's generation defaults (steps, guidance, ...), as measured by
-    benchmarks/eval_default.py."""
+         defaults: dict | None = None, data: str | os.PathLike | None = None,
+         records: str | os.PathLike | None = None) -> Path:
+    """A trained torch bundle (with a sentence-onnx text encoder) -> the default-model folder, with
+    a model card in each form. `defaults` overrides the bundle's generation defaults (steps,
+    guidance, ...), as measured by benchmarks/eval_default.py; `data` and `records` are the card's
+    sources (`training_objects`; default: the run's data folder and default_data's layout)."""
     import torch
 
     from exporters.onnx import export_onnx, store_initializers_fp16
@@ -65,6 +80,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     from gimdiff_cli.models.bundle import load_bundle, save_bundle
     from gimdiff_cli.text.encoders import SentenceText
 
+    objects = training_objects(data or run_data(trained), records)
     src = load_bundle(trained)
     if not isinstance(src.text, SentenceText):
         raise InputError(f"{trained}: the default model needs the sentence encoder (a CLIP bundle would ship "
@@ -92,11 +108,72 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
         index["onnx"]["weights_dtype"] = "float16"
         (tmp / "onnx" / "gimdiff_bundle.json").write_text(json.dumps(index, indent=2, sort_keys=True))
         progress(f"checks: {', '.join(f'{c.graph} {c.max_abs_error:.1e}' for c in export.checks)}")
+        write_cards(tmp, objects, progress)
         replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def run_data(trained: str | os.PathLike) -> Path:
+    """The data folder the run that wrote `trained` (RUN_DIR/model) trained on: RUN_DIR/config.json's
+    data.path."""
+    config = Path(trained).parent / "config.json"
+    path = read_json_object(config, missing="missing (pass --data: the `gimdiff convert` folder the model "
+                                            "was trained on)").get("data", {}).get("path")
+    if not isinstance(path, str):
+        raise InputError(f"{config}: no data.path (pass --data)")
+    return Path(path)
+
+
+def training_objects(data: str | os.PathLike, records: str | os.PathLike | None = None) -> list:
+    """The objects of a `gimdiff convert` folder (its ok rows and captions, as training reads them)
+    -> model_card.TrainingObject list, with category and colour from synth's captions.jsonl
+    `records` (default: DATA/../synth/captions.jsonl when it exists, default_data's layout)."""
+    from gimdiff_cli.model_card import TrainingObject
+    from gimdiff_cli.train.data import read_items
+
+    data = Path(data)
+    default = data.parent / "synth" / "captions.jsonl"
+    looks = synth_looks(Path(records)) if records else synth_looks(default) if default.is_file() else {}
+    return [TrainingObject(item.path.stem, item.captions, *looks.get(item.path.stem, (None, None)))
+            for item in read_items(data)]
+
+
+def synth_looks(path: Path) -> dict[str, tuple[str, str]]:
+    """synth's captions.jsonl -> object id -> (category, colour)."""
+    looks = {}
+    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+        try:
+            row = json.loads(line) if line.strip() else None
+            if row is not None:
+                looks[row["id"]] = (row["category"], row["colour"])
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise InputError(f"{path}:{n}: not a synth record (want JSON with id, category, colour)") from None
+    return looks
+
+
+def write_cards(folder: str | os.PathLike, objects: list, progress=print) -> list[Path]:
+    """The model card of FOLDER's two forms (same card, from the torch index and the shared
+    encoder; the prompt check calibrated on `objects`) -> the written model_card.json paths."""
+    from gimdiff_cli.bundle_index import INDEX
+    from gimdiff_cli.model_card import calibrate_check, card_document, encoder_identity, sentence_embedder, write_card
+    from gimdiff_cli.synth.categories import CATEGORIES
+    from gimdiff_cli.synth.palette import COLOURS
+
+    folder = Path(folder)
+    text = folder / "text_encoder"
+    data = card_document(objects, read_json_object(folder / "torch" / INDEX), NAME, DESCRIPTION, DOCUMENTATION,
+                         COLOURS, CATEGORIES)
+    check = calibrate_check(objects, sentence_embedder(text), encoder_identity(text))
+    prototypes = None
+    if check is not None:
+        prototypes, data["prompt_check"] = check
+        cal = data["prompt_check"]["calibration"]
+        progress(f"model card: {len(objects)} objects, prompt check threshold {data['prompt_check']['threshold']} "
+                 f"({cal['pass_rate']:.1%} of {cal['held_out_captions']} held-out captions pass)")
+    return [write_card(folder / form, data, prototypes) for form in FORMS]
 
 
 def folder_size(path: Path) -> int:
@@ -111,11 +188,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
     ap.add_argument("--geometry-guidance", type=float, help="default guidance scale of its geometry stream")
     ap.add_argument("--smooth", type=int, help="default within-chart smoothing iterations of generated GIMs")
+    ap.add_argument("--data", type=Path, help="the convert folder it was trained on (default: the run's data.path)")
+    ap.add_argument("--synth-captions", type=Path, help="synth's captions.jsonl for the card's categories and "
+                    "colours (default: DATA/../synth/captions.jsonl)")
+    ap.add_argument("--card-only", action="store_true", help="rewrite only the model cards of --out")
     args = ap.parse_args(argv)
+    if args.card_only:
+        objects = training_objects(args.data or run_data(args.trained), args.synth_captions)
+        for path in write_cards(args.out, objects):
+            print(path)
+        return
     defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),
                                   ("geometry_guidance", args.geometry_guidance), ("smooth", args.smooth))
                 if v is not None}
-    out = ship(args.trained, args.out, defaults=defaults)
+    out = ship(args.trained, args.out, defaults=defaults, data=args.data, records=args.synth_captions)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")
     print(f"{out}: {folder_size(out) / 2**20:.1f} MiB in all")

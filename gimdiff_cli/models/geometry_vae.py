@@ -55,6 +55,13 @@ def vae_scale_factor(config: Any) -> int:
     return 2 ** (len(blocks) - 1)
 
 
+def latent_shape(vae, resolution: int) -> tuple[int, int, int]:
+    """(channels, h, w) of the latents `vae` (an AutoencoderKL or a patch codec) makes of a
+    resolution x resolution image."""
+    f = vae_scale_factor(vae.config)
+    return (int(vae.config.latent_channels), resolution // f, resolution // f)
+
+
 def make_geometry_vae(base_vae_config: dict, geometry_channels: int = 4, latent_channels: int = 4):
     """A fresh AutoencoderKL for geometry images, shaped like the base VAE.
 

@@ -95,7 +95,7 @@ def plan(kind: str, text, vaes: dict[str, nn.Module], captions: set[str], object
     samples: the samples this process draws in the stage (steps x its share of the batch).
     precomputed: what a latent store provides ("contexts", VAE names): never cached.
     """
-    from gimdiff_cli.train.stages import latent_shape
+    from gimdiff_cli.models.geometry_vae import latent_shape
 
     used = {"base": ("albedo_vae",), "pair": ("albedo_vae", "geometry_vae")}.get(kind)
     if used is None or budget_bytes <= 0:

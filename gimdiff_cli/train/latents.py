@@ -111,7 +111,7 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
     from exporters import atomic_write_bytes
     from gimdiff_cli.models.bundle import load_vae, torch_components
     from gimdiff_cli.train.data import read_items, rotated, unrotated_arrays
-    from gimdiff_cli.train.stages import vae_scale_factor
+    from gimdiff_cli.models.geometry_vae import vae_scale_factor
 
     rotations = tuple(int(r) for r in rotations)
     if not rotations or any(r not in (0, 90, 180, 270) for r in rotations) or len(set(rotations)) != len(rotations):

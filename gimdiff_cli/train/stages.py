@@ -25,8 +25,9 @@ from torch import nn
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim.coords import model_channels
 from gimdiff_cli.models.albedo_vae import albedo_vae_loss
-from gimdiff_cli.models.geometry_vae import geometry_vae_loss, vae_scale_factor
+from gimdiff_cli.models.geometry_vae import geometry_vae_loss, latent_shape, vae_scale_factor
 from gimdiff_cli.sampling.schedule import PREDICTION_TYPES, Schedule, prediction_target
+from gimdiff_cli.train.cache import FrozenEncodings
 
 TRAINED = {"vae": ("geometry_vae",), "albedo_vae": ("albedo_vae",), "pair": ("pair.geometry", "pair.communication"),
            "base": ("pair.base",)}
@@ -244,11 +245,6 @@ def _noise(seeds: list[int], shapes: list[tuple], device) -> list[torch.Tensor]:
     return [torch.stack(d).to(device) for d in draws]
 
 
-def latent_shape(vae: nn.Module, resolution: int) -> tuple[int, int, int]:
-    f = vae_scale_factor(vae.config)
-    return (int(vae.config.latent_channels), resolution // f, resolution // f)
-
-
 def encode(vae: nn.Module, posterior: tuple[torch.Tensor, torch.Tensor], eps: torch.Tensor) -> torch.Tensor:
     """Posterior (mean, std) and eps -> (mean + std eps - shift) x scaling_factor, in float32."""
     mean, std = posterior
@@ -283,8 +279,6 @@ def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tenso
 def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodings=None) -> dict:
     """A collated batch (data.collate) -> the objective's keyword inputs, on `device`.
     encodings: the stage's cache.FrozenEncodings (None: encode everything afresh)."""
-    from gimdiff_cli.train.cache import FrozenEncodings
-
     enc = encodings or FrozenEncodings(models.text, models.vaes)
 
     def on_device(x: torch.Tensor) -> torch.Tensor:  # non-blocking from pinned batches (data.micro_batches)
