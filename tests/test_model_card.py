@@ -208,3 +208,15 @@ def test_info_json_on_a_gim_is_unchanged(tmp_path):
 
     facts = json.loads(info(REPO / "examples" / "mushroom.npz", "--json").stdout)
     assert facts["kind"] == "geometry image" and "model_card" not in facts
+
+
+def test_generate_warns_in_one_line_for_a_prompt_it_does_not_know(tmp_path):
+    """As a user meets it: the object is still made, and stderr says why it will be rough."""
+    warned = CliRunner().invoke(main, ["generate", "a fire-breathing dragon", "-o", str(tmp_path / "d.glb"),
+                                       "--steps", "2"])
+    assert warned.exit_code == 0, warned.output
+    lines = [line for line in warned.stderr.splitlines() if "unlike anything" in line]
+    assert len(lines) == 1 and lines[0].startswith('gimdiff: warning: "a fire-breathing dragon"') and "chairs" in lines[0]
+    assert (tmp_path / "d.glb").is_file()
+    known = CliRunner().invoke(main, ["generate", "a red wooden chair", "-o", str(tmp_path / "c.glb"), "--steps", "2"])
+    assert known.exit_code == 0 and "unlike anything" not in known.stderr

@@ -435,7 +435,7 @@ def test_two_processes_on_gloo_keep_identical_weights(tmp_path, sample):
 
 
 def test_checkpointing_and_loader_workers_change_nothing_and_bf16_runs(tmp_path, sample):
-    from gimdiff_cli.train.loop import train
+    from gimdiff_cli.train.loop import resolved_precision, train
 
     cfg = short(sample, "stages.2.steps=1", "stages.3.steps=2")
     train(cfg, tmp_path / "plain")
@@ -443,8 +443,16 @@ def test_checkpointing_and_loader_workers_change_nothing_and_bf16_runs(tmp_path,
     assert_same_weights(final_weights(tmp_path / "plain"), final_weights(tmp_path / "gc"), atol=1e-5)
     train(apply_override(cfg, "data.num_workers=2"), tmp_path / "workers")
     assert_same_weights(final_weights(tmp_path / "plain"), final_weights(tmp_path / "workers"))
-    train(apply_override(cfg, "precision=bf16"), tmp_path / "bf16")
+    model = train(apply_override(cfg, "precision=bf16"), tmp_path / "bf16")
     assert all(np.isfinite(r["loss"]) for r in rows(tmp_path / "bf16"))
+    # Under bf16 the frozen modules are stored in bf16 for the stage (stages.lower_frozen) and put
+    # back exactly: the text encoder (frozen in every stage of this run) comes out bit for bit.
+    from gimdiff_cli.models.bundle import load_bundle
+
+    start, trained = load_bundle(sample["bundle"]), load_bundle(model)
+    assert resolved_precision(cfg, torch.device("cpu")) == "fp32"  # auto is fp32 on a CPU
+    for (name, a), b in zip(start.text.model.state_dict().items(), trained.text.model.state_dict().values()):
+        assert b.dtype == torch.float32 and torch.equal(a, b), name
 
 
 @pytest.mark.slow
