@@ -240,7 +240,7 @@ def mask_components(mask: np.ndarray) -> int:
 def neighbour_spacing(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> float:
     """Median 3D distance between 4-neighbour pixels of one chart: xyz (H, W, 3), mask (H, W)
     bool, chart (H, W) int -> float in xyz's units (NaN when no two such pixels touch)."""
-    from gimdiff_cli.mesh.triangulate import neighbour_distances  # numpy only
+    from gimdiff_cli.mesh.spacing import neighbour_distances  # numpy only
 
     d, _ = neighbour_distances(np.asarray(xyz, np.float64), np.where(np.asarray(mask, bool), chart, -1))
     return float(np.median(d)) if len(d) else float("nan")

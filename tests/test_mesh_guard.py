@@ -4,7 +4,8 @@ import pytest
 from conftest import REPO, grid_gim
 from gimdiff_cli.gim import GeometryImage, load_gim
 from gimdiff_cli.mesh import extract_mesh, triangulate_gim
-from gimdiff_cli.mesh.triangulate import DEFAULT_MAX_EDGE_RATIO, reference_spacing
+from gimdiff_cli.mesh.spacing import reference_spacing
+from gimdiff_cli.mesh.triangulate import DEFAULT_MAX_EDGE_RATIO
 
 EXAMPLE = REPO / "examples" / "mushroom.npz"
 
@@ -41,8 +42,9 @@ def test_a_jump_loses_exactly_the_faces_across_it():
     # shorter-diagonal split keeps the jumped pixel out of the other).
     assert len(crossing) == 2 * (h - 1) + 4
     assert after == before - crossing
-    # The mesh stays valid: every pixel is still a vertex, face indices in range.
-    assert len(gpix) == len(pix) == h * w
+    # The mesh stays valid: the jumped pixel, left without a face, is no vertex any more (no
+    # unused vertices, docs/mesh.md); face indices in range.
+    assert len(pix) == h * w and len(gpix) == h * w - 1
     for part in guarded:
         assert part.faces.min() >= 0 and part.faces.max() < len(part.vertices)
     mesh = extract_mesh(jumpy)

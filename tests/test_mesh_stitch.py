@@ -1,8 +1,10 @@
 import numpy as np
+import pytest
 
 from gimdiff_cli.gim import GeometryImage
 from gimdiff_cli.mesh import extract_mesh
-from gimdiff_cli.mesh.stitch import open_boundary_length, stitch
+from gimdiff_cli.mesh.normals import face_normals
+from gimdiff_cli.mesh.stitch import hygiene, open_boundary_length, spacing, stitch
 
 
 def merged_length(mesh):
@@ -10,9 +12,10 @@ def merged_length(mesh):
     return open_boundary_length(m.vertices, m.faces)
 
 
-def two_chart_plane(gap_px=2, offset=0.0, h=12, w=10):
+def two_chart_plane(gap_px=2, offset=0.0, h=12, w=10, crack=0.0):
     """A plane cut into two charts that meet along x = 0 in 3D but sit apart in the image
-    (with `offset`, the right chart is moved away from the seam in z instead)."""
+    (with `offset`, the right chart is moved away from the seam in z instead; with `crack`, it
+    is moved that far along +x, leaving a crack)."""
     W = 2 * w + gap_px
     xyz = np.zeros((h, W, 3), np.float32)
     chart = np.full((h, W), -1, np.int32)
@@ -22,27 +25,50 @@ def two_chart_plane(gap_px=2, offset=0.0, h=12, w=10):
     # The right chart is sampled more finely along the seam (offset by half a step), as two charts
     # of a converted mesh are: their border vertices do not coincide.
     y2 = np.clip(y + 0.5 / (h - 1), -0.5, 0.5)
-    xyz[:, w + gap_px:] = np.stack([j / (w - 1), -y2, np.full_like(y, offset)], -1)
+    xyz[:, w + gap_px:] = np.stack([j / (w - 1) + crack, -y2, np.full_like(y, offset)], -1)
     chart[:, :w], chart[:, w + gap_px:] = 0, 1
     mask = chart >= 0
     albedo = np.zeros((h, W, 3), np.uint8)
     return GeometryImage(xyz=xyz, mask=mask, albedo=albedo, chart=chart)
 
 
-def test_seam_between_two_charts_closes():
-    mesh = extract_mesh(two_chart_plane())
-    before = merged_length(mesh)
-    after = merged_length(stitch(mesh))
-    outer = 2 * 2.0 + 2 * 1.0  # the plane's own border: 2 x 1 rectangle
-    assert before > outer + 1.5, "the seam counts twice before stitching"
-    # Border vertices half a step apart on the two sides (the hard case: no vertex has an exact
-    # partner) still close most of the crack; what is left are T-junction slivers.
-    assert after >= outer - 1e-6 and (after - outer) < 0.3 * (before - outer), (before, after)
+def nearest_distance(points, to):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(to).query(points)[0]
+
+
+def test_a_seam_with_t_junctions_closes_exactly_without_moving_anything():
+    # Both borders lie on x = 0, sampled at different heights: a converted GIM's seam.
+    mesh = extract_mesh(two_chart_plane(), normals=False)
     stitched = stitch(mesh)
+    outer = 2 * 2.0 + 2 * 1.0  # the plane's own border: 2 x 1 rectangle
+    assert merged_length(mesh) > outer + 1.5, "the seam counts twice before stitching"
+    assert merged_length(stitched) == pytest.approx(outer), "every T-junction is closed"
     assert [p.name for p in stitched.parts] == [p.name for p in mesh.parts], "parts stay separate"
     for a, b in zip(mesh.parts, stitched.parts):
-        moved = np.linalg.norm(a.vertices - b.vertices, axis=1)
-        assert moved.max() <= 1.5 * (1 / 9) + 1e-6, "nothing moves further than the tolerance"
+        # Each side gains the other's seam vertices; no vertex leaves its place.
+        assert len(b.vertices) > len(a.vertices)
+        assert nearest_distance(a.vertices, b.vertices).max() == 0.0
+        assert nearest_distance(b.vertices, np.concatenate([p.vertices for p in mesh.parts])).max() == 0.0
+        assert np.all(face_normals(b.vertices, b.faces)[:, 2] > 0), "no face turns"
+        assert b.uv is not None and b.uv.shape == (len(b.vertices), 2)
+    assert hygiene(stitched) == {"zero_area_faces": 0, "unused_vertices": 0, "non_manifold_edges": 0}
+
+
+def test_a_crack_closes_and_stays_manifold():
+    # The right chart 0.4 spacings off along +x: a crack, as between a generated GIM's charts.
+    step = 1 / 9
+    mesh = extract_mesh(two_chart_plane(crack=0.4 * step), normals=False)
+    stitched = stitch(mesh)
+    outer = 2 * 2.0 + 2 * 1.0 + 0.4 * step * 2  # the outline grows by the crack's width
+    before, after = merged_length(mesh), merged_length(stitched)
+    assert after - outer < 0.05 * (before - outer), (before, after)
+    assert hygiene(stitched)["non_manifold_edges"] == 0
+    before_points = np.concatenate([p.vertices for p in mesh.parts])
+    for b in stitched.parts:
+        assert nearest_distance(b.vertices, before_points).max() <= 1.5 * spacing(mesh), "moves within the tolerance"
+        assert np.all(face_normals(b.vertices, b.faces)[:, 2] > 0), "no face turns"
 
 
 def test_parts_that_only_come_close_are_not_fused():
@@ -65,9 +91,33 @@ def test_a_chart_wrapped_round_a_cylinder_closes_its_own_seam():
     mesh = extract_mesh(gim)
     rings = 2 * 2 * np.pi * 0.3
     before, after = merged_length(mesh), merged_length(stitch(mesh))
-    assert before > rings + 1.5 and (after - rings) < 0.35 * (before - rings), (before, after, rings)
+    assert before > rings + 1.5 and (after - rings) < 0.05 * (before - rings), (before, after, rings)
+    assert hygiene(stitch(mesh))["non_manifold_edges"] == 0
 
 
-def test_closed_parts_are_untouched_and_commands_stitch_by_default(tmp_path):
+def test_three_sheets_on_one_seam_leave_no_non_manifold_edge():
+    # Two coplanar charts and a third standing up along their seam, sampled almost alike along it:
+    # zippering all three onto one line would give 8 of its edges three faces each (measured with
+    # the check switched off); the zipper takes those back.
+    h, w, gap = 9, 6, 2
+    W = 3 * w + 2 * gap
+    xyz = np.zeros((h, W, 3), np.float32)
+    chart = np.full((h, W), -1, np.int32)
+    i, j = np.mgrid[0:h, 0:w].astype(np.float32)
+    s = j / (w - 1)
+    sheets = (lambda y: (s - 1, y, 0 * s), lambda y: (s, y, 0 * s), lambda y: (0 * s, y, s))
+    for k, sheet in enumerate(sheets):
+        cols = slice(k * (w + gap), k * (w + gap) + w)
+        xyz[:, cols] = np.stack(sheet(np.clip((i + 0.02 * k) / (h - 1), 0, 1)), -1)
+        chart[:, cols] = k
+    # The first chart's right column and the others' left columns lie on x = z = 0.
+    gim = GeometryImage(xyz=xyz, mask=chart >= 0, albedo=np.zeros((h, W, 3), np.uint8), chart=chart)
+    mesh = extract_mesh(gim, normals=False)
+    stitched = stitch(mesh)
+    assert hygiene(stitched) == {"zero_area_faces": 0, "unused_vertices": 0, "non_manifold_edges": 0}
+    assert merged_length(stitched) < merged_length(mesh), "where two sheets can be zippered, they are"
+
+
+def test_commands_stitch_by_default():
     mesh = extract_mesh(two_chart_plane(), stitch=True)
     assert merged_length(mesh) < merged_length(extract_mesh(two_chart_plane())) - 1.5

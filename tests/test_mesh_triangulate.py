@@ -6,7 +6,8 @@ import pytest
 from conftest import grid_gim
 from gimdiff_cli.gim import GeometryImage
 from gimdiff_cli.mesh import extract_mesh, triangulate_gim
-from gimdiff_cli.mesh.normals import face_normals
+from gimdiff_cli.mesh.normals import DEGENERATE_HEIGHT, face_normals
+from gimdiff_cli.mesh.triangulate import DEFAULT_DIAGONAL, DIAGONALS
 
 
 def canonical(tri):
@@ -15,18 +16,45 @@ def canonical(tri):
     return tuple(int(t) for t in np.roll(tri, -k))
 
 
-def reference_triangles(xyz, labels):
-    """Per-block Sander triangulation written the slow, obvious way (test oracle)."""
+def reference_triangles(xyz, labels, rule="crease"):
+    """Per-block Sander triangulation written the slow, obvious way (test oracle): the split of a
+    full block ranks proper and unfolded > with a degenerate triangle > folded, the rule decides
+    within a rank; degenerate triangles are never emitted."""
     h, w = labels.shape
+    same = labels[:, 1:] == labels[:, :-1]
+    dist = np.linalg.norm(xyz[:, 1:] - xyz[:, :-1], axis=-1)[same & (labels[:, 1:] >= 0)]
+    full_pairs = []
+    for i, j in itertools.product(range(h - 1), range(w - 1)):
+        block = labels[i:i + 2, j:j + 2]
+        if block.min() >= 0 and (block == block[0, 0]).all():
+            full_pairs += [np.sum((xyz[i, j + 1] - xyz[i, j]) ** 2), np.sum((xyz[i + 1, j] - xyz[i, j]) ** 2)]
+    tiny = DEGENERATE_HEIGHT * float(np.median(full_pairs)) if full_pairs else 0.0
+    normal = lambda p, q, r: np.cross(xyz[q] - xyz[p], xyz[r] - xyz[p])
+    proper = lambda tri: np.linalg.norm(normal(*tri)) > tiny
     out = set()
     for i, j in itertools.product(range(h - 1), range(w - 1)):
         p = {"a": (i, j), "b": (i, j + 1), "c": (i + 1, j), "d": (i + 1, j + 1)}
         lab = {k: labels[v] for k, v in p.items()}
         pid = {k: v[0] * w + v[1] for k, v in p.items()}
         if min(lab.values()) >= 0 and len(set(lab.values())) == 1:
+            splits = {"ad": [("a", "c", "d"), ("a", "d", "b")], "bc": [("a", "c", "b"), ("b", "c", "d")]}
+            rank, cos = {}, {}
+            for name, tris in splits.items():
+                n1, n2 = (normal(*(p[k] for k in tri)) for tri in tris)
+                cos[name] = n1 @ n2 / max(np.linalg.norm(n1) * np.linalg.norm(n2), 1e-30)
+                ok = all(proper([p[k] for k in tri]) for tri in tris)
+                rank[name] = (2 if cos[name] > -0.5 else 0) if ok else 1
             ad = np.sum((xyz[p["a"]] - xyz[p["d"]]) ** 2)
             bc = np.sum((xyz[p["b"]] - xyz[p["c"]]) ** 2)
-            tris = [("a", "c", "d"), ("a", "d", "b")] if ad <= bc else [("a", "c", "b"), ("b", "c", "d")]
+            by_rule = {"fixed": True, "shorter": ad <= bc, "longer": ad >= bc, "planar": cos["ad"] >= cos["bc"]}
+            if rule == "crease":
+                beyond = {"a": (i - 1, j - 1), "d": (i + 2, j + 2), "b": (i - 1, j + 2), "c": (i + 2, j - 1)}
+                inside = all(0 <= y < h and 0 <= x < w and labels[y, x] == lab["a"] for y, x in beyond.values())
+                bend = {f"{x}{y}": np.sum((xyz[beyond[x]] + xyz[beyond[y]] - xyz[p[x]] - xyz[p[y]]) ** 2)
+                        for x, y in ("ad", "bc")} if inside else None
+                by_rule["crease"] = bend["ad"] < bend["bc"] if inside and bend["ad"] != bend["bc"] else ad >= bc
+            split = by_rule[rule] if rank["ad"] == rank["bc"] else rank["ad"] > rank["bc"]
+            tris = splits["ad" if split else "bc"]
         else:
             tris = []
             for omit, tri in (("b", "acd"), ("c", "adb"), ("d", "acb"), ("a", "bcd")):
@@ -34,7 +62,8 @@ def reference_triangles(xyz, labels):
                 if len(ls) == 1 and lab[tri[0]] >= 0 and lab[omit] != lab[tri[0]]:
                     tris.append(tuple(tri))
         for tri in tris:
-            out.add((lab[tri[0]], canonical(np.array([pid[k] for k in tri]))))
+            if proper([p[k] for k in tri]):
+                out.add((lab[tri[0]], canonical(np.array([pid[k] for k in tri]))))
     return out
 
 
@@ -73,32 +102,82 @@ def test_every_2x2_configuration_matches_sanders_rules():
         assert n == {4: 2, 3: 1}.get(int(mask.sum()), 0), f"mask {mask.tolist()}"
 
 
-def test_split_follows_the_shorter_3d_diagonal():
+def test_split_follows_the_shorter_3d_diagonal_under_that_rule():
     xyz = np.zeros((2, 2, 3), np.float32)
     xyz[0, 0], xyz[0, 1], xyz[1, 0], xyz[1, 1] = [0, 0, 0], [1, 0, 0], [0, 0, -1], [1, 0, -1]
     mask = np.ones((2, 2), bool)
     for lift, short in ((0.0, "ad"), (1.0, "bc")):  # a tie takes a-d; lifting d lengthens a-d
         xyz[1, 1, 1] = lift
-        (part,), pix = triangulate_gim(xyz, mask, None)
+        (part,), pix = triangulate_gim(xyz, mask, None, diagonal="shorter")
         edges = {frozenset(pix[f][[k, (k + 1) % 3]]) for f in part.faces for k in range(3)}
         diag = frozenset({0, 3}) if short == "ad" else frozenset({1, 2})
         assert diag in edges, short
 
 
-def test_random_gims_match_the_reference():
+@pytest.mark.parametrize("rule", DIAGONALS)
+def test_random_gims_match_the_reference(rule):
     rng = np.random.default_rng(42)
     for trial in range(30):
         h, w = rng.integers(2, 14, 2)
         xyz = rng.normal(size=(h, w, 3)).astype(np.float32)
+        if trial % 5 == 1:  # smooth sheets too, where the crease rule has pixels beyond
+            i, j = np.mgrid[0:h, 0:w]
+            xyz = np.stack([j, np.sin(i + 0.3 * j) + 0.05 * xyz[..., 1], i], -1).astype(np.float32)
         mask = rng.random((h, w)) < rng.uniform(0.3, 1.0)
         chart = np.where(mask, rng.integers(0, 3, (h, w)), -1).astype(np.int32)
         if trial % 3 == 0:  # big arbitrary ids must work too
             chart = np.where(mask, chart * 1_000_003 + 7, -1).astype(np.int32)
-        parts, pix = triangulate_gim(xyz, mask, chart)
+        if trial % 4 == 2:  # mostly one chart, so that most blocks are full
+            chart = np.where(mask, 5, -1).astype(np.int32)
+        parts, pix = triangulate_gim(xyz, mask, chart, diagonal=rule)
         got = triangles_as_pixels(parts, pix)
         ids = np.unique(chart[mask])
-        want = {(int(np.searchsorted(ids, lab)), tri) for lab, tri in reference_triangles(xyz, chart)}
+        want = {(int(np.searchsorted(ids, lab)), tri) for lab, tri in reference_triangles(xyz, chart, rule)}
         assert got == want, f"trial {trial}"
+        used = np.concatenate([np.unique(p.faces) for p in parts]) if parts else np.zeros(0)
+        assert len(used) == len(pix), "every vertex is used by a face"
+
+
+def test_a_fold_along_a_diagonal_is_split_along_it():
+    # A sheet folded by 90 degrees along the pixel diagonal i = j: the shorter diagonal of every
+    # block on the fold is the chord across it, the flatter one the fold itself.
+    n = 9
+    i, j = np.mgrid[0:n, 0:n].astype(np.float64)
+    along, across = (i + j) / np.sqrt(2), (j - i) / np.sqrt(2)
+    xyz = np.stack([along, np.maximum(across, 0), np.maximum(-across, 0)], -1).astype(np.float32)
+    mask = np.ones((n, n), bool)
+    fold = {(k * n + k, (k + 1) * n + k + 1) for k in range(1, n - 3)}  # blocks with pixels beyond
+    for rule, on_fold in (("crease", True), ("longer", True), ("shorter", False), ("planar", False)):
+        (part,), pix = triangulate_gim(xyz, mask, None, diagonal=rule)
+        edges = {tuple(sorted(pix[f][[k, (k + 1) % 3]])) for f in part.faces for k in range(3)}
+        assert fold <= edges if on_fold else not fold & edges, rule
+    (part,), _ = triangulate_gim(xyz, mask, None)
+    # Along the fold every triangle lies in one of the two planes: normals +z or +y only.
+    n_ = face_normals(part.vertices, part.faces)
+    n_ /= np.linalg.norm(n_, axis=1, keepdims=True)
+    assert np.all(np.isclose(np.abs(n_).max(axis=1), 1, atol=1e-5)), "no triangle cuts the fold"
+    assert DEFAULT_DIAGONAL == "crease"
+
+
+def test_coincident_and_collinear_pixels_give_no_degenerate_faces():
+    # Border pixels written onto the chart's outline, as `gimdiff convert` does: the last column
+    # takes the positions of the one before it (coincident) and the last row lies on one line.
+    h, w = 7, 8
+    i, j = np.mgrid[0:h, 0:w].astype(np.float32)
+    xyz = np.stack([j, np.zeros_like(i), -i], -1)
+    xyz[:, -1] = xyz[:, -2]
+    xyz[-1, :, 2] = xyz[-2, :, 2]  # collinear with, and coincident to, the row above
+    xyz[0, 0] = xyz[1, 1]  # one block's diagonal corners coincide: no area, no folded pair
+    mask = np.ones((h, w), bool)
+    for rule in DIAGONALS:
+        parts, pix = triangulate_gim(xyz, mask, None, diagonal=rule)
+        (part,) = parts
+        area = np.linalg.norm(face_normals(part.vertices, part.faces), axis=1)
+        assert area.min() > 1e-3, rule
+        assert np.all(face_normals(part.vertices, part.faces)[:, 1] < 0), "all face one way (-y), none folded"
+        assert len(np.unique(part.faces)) == len(part.vertices) == len(pix), "no unused vertex"
+        # The sheet is (w - 2) x (h - 2); only the block whose corner moved loses its unit area.
+        assert 0.5 * area.sum() == pytest.approx((w - 2) * (h - 2) - 1, rel=1e-5), "the surface is kept"
 
 
 def test_never_joins_charts_or_wraps_at_the_border():

@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-# Vertices that no face touches (a lone valid pixel) have no normal of their own; glTF wants unit
-# normals everywhere, so they get +Y.
+# Vertices that no face touches have no normal of their own; glTF wants unit normals everywhere,
+# so they get +Y (extraction and stitching leave no such vertex; other callers may).
 FALLBACK_NORMAL = np.array([0.0, 1.0, 0.0], np.float32)
+# A face no higher than this many pixel spacings over a base of one spacing (doubled area at most
+# DEGENERATE_HEIGHT spacing^2) is degenerate. Converted meshes have two clusters: collinear or
+# coincident boundary-ring pixels under 1e-5 (float32 rounding) and real faces, almost all above
+# 1e-3; dropping a face this low moves no surface point visibly.
+DEGENERATE_HEIGHT = 1e-4
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -15,6 +20,14 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float32)
     a, b, c = (np.take(v, faces[:, k], axis=0) for k in range(3))
     return np.cross(b - a, c - a)
+
+
+def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, spacing: float,
+                     height: float = DEGENERATE_HEIGHT) -> np.ndarray:
+    """vertices: (V, 3), faces: (F, 3), spacing: the mesh's pixel spacing (3D units) -> (F,) bool,
+    the faces whose doubled area is at most height * spacing^2 (module constant)."""
+    n = face_normals(vertices, faces).astype(np.float64)
+    return np.sqrt(np.einsum("ij,ij->i", n, n)) <= height * spacing * spacing
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -59,14 +59,14 @@ def smooth_positions(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray | None
     cut instead of being smeared into a ramp. The result has xyz's dtype; pixels outside the
     mask are copied unchanged, and no pixel ever reads another chart's.
     """
-    from gimdiff_cli.mesh.triangulate import _compact_labels, reference_spacing
+    from gimdiff_cli.mesh.spacing import compact_labels, reference_spacing
 
     xyz = np.asarray(xyz)
     mask = np.asarray(mask, dtype=bool)
     if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[:2] != mask.shape:
         raise ValueError(f"xyz has shape {xyz.shape} and mask {mask.shape}, want (H, W, 3) and (H, W)")
     labels = np.where(mask, 0 if chart is None else np.asarray(chart), -1)
-    labels, num_labels = _compact_labels(np.where(labels < 0, -1, labels))
+    labels, num_labels = compact_labels(np.where(labels < 0, -1, labels))
     out = xyz.copy()
     if iterations <= 0 or radius <= 0 or num_labels == 0:
         return out
