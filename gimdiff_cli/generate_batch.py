@@ -39,6 +39,7 @@ from typing import Callable
 
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.generate import Prompt
+from gimdiff_cli.jsonfile import json_object_line
 
 MANIFEST = "manifest.jsonl"
 JSONL_KEYS = ("prompt", "seed", "negative", "name")
@@ -125,12 +126,7 @@ def _jsonl_row(path: Path, n: int, line: str) -> dict | None:
     if not line:
         return None
     where = f"{path}: line {n}"
-    try:
-        row = json.loads(line)
-    except json.JSONDecodeError as e:
-        raise InputError(f"{where} is not JSON ({e.msg})") from None
-    if not isinstance(row, dict):
-        raise InputError(f"{where}: want a JSON object with a prompt, got {type(row).__name__}")
+    row = json_object_line(line, where)
     unknown = sorted(set(row) - set(JSONL_KEYS))
     if unknown:
         raise InputError(f"{where}: unknown key {', '.join(map(repr, unknown))} (want {', '.join(JSONL_KEYS)})")

@@ -20,3 +20,15 @@ def read_json_object(path: Path, missing: str = "missing") -> dict:
     if not isinstance(value, dict):
         raise InputError(f"{path}: want a JSON object, found a {type(value).__name__}")
     return value
+
+
+def json_object_line(line: str, where: str) -> dict:
+    """One JSONL line -> its JSON object, or InputError `{where}: not valid JSON (...)` / `{where}:
+    want a JSON object, found a ...` (`where` names the file and line)."""
+    try:
+        value = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{where}: not valid JSON ({e.msg})") from None
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: want a JSON object, found a {type(value).__name__}")
+    return value

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.jsonfile import json_object_line
 from gimdiff_cli.render.plot import COLOURS, INK, Axes, Canvas
 
 METRICS, VALIDATION = "metrics.jsonl", "validation.jsonl"
@@ -70,12 +71,7 @@ def read_rows(path: Path, required: dict[str, tuple[type, ...]]) -> list[dict]:
     for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
         if not line.strip():
             continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{path}:{n}: not valid JSON ({e.msg})") from None
-        if not isinstance(row, dict):
-            raise InputError(f"{path}:{n}: want a JSON object, found a {type(row).__name__}")
+        row = json_object_line(line, f"{path}:{n}")
         for key, types in required.items():
             if not isinstance(row.get(key), types) or isinstance(row.get(key), bool):
                 raise InputError(f"{path}:{n}: {key!r} is {json.dumps(row.get(key))[:40]}, want "

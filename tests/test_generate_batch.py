@@ -192,8 +192,8 @@ def test_usage_errors(tmp_path, args, words):
 
 
 @pytest.mark.parametrize("name, text, words", [
-    ("p.jsonl", '{"prompt": "a mug"}\n\n{"prompt": "a chair",}\n', "p.jsonl: line 3 is not JSON"),
-    ("p.jsonl", '{"prompt": "a mug"}\n["a chair"]\n', "p.jsonl: line 2: want a JSON object with a prompt"),
+    ("p.jsonl", '{"prompt": "a mug"}\n\n{"prompt": "a chair",}\n', "p.jsonl: line 3: not valid JSON"),
+    ("p.jsonl", '{"prompt": "a mug"}\n["a chair"]\n', "p.jsonl: line 2: want a JSON object, found a list"),
     ("p.jsonl", '{"prompt": ""}\n', "p.jsonl: line 1: prompt is '', want a non-empty string"),
     ("p.jsonl", '{"prompt": "a mug", "sed": 3}\n',
      "p.jsonl: line 1: unknown key 'sed' (want prompt, seed, negative, name)"),
