@@ -1,7 +1,7 @@
 # The embedded default model (docs/default-model.md): the paper's recipe in miniature, on a CPU.
 #
 #   python -m gimdiff_cli.train.default_data runs/default      # synth -> convert (64 px) -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the three stages below (about 1 h 35 min, 2 cores)
+#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (about 2 h 20 min, 2 cores)
 #   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
 #
 # Relative paths are taken from the working directory (run from the repository root).
