@@ -39,7 +39,7 @@ from typing import Callable
 
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.generate import Prompt
-from gimdiff_cli.jsonfile import json_object_line
+from gimdiff_cli.jsonfile import json_object_line, last_rows
 
 MANIFEST = "manifest.jsonl"
 JSONL_KEYS = ("prompt", "seed", "negative", "name")
@@ -207,15 +207,7 @@ def plan_batch(jobs: list[Job], outdir: str | os.PathLike, fmt: str = "glb", sav
 
 def _read_manifest(path: Path) -> dict[str, dict]:
     """name -> its last row; unreadable lines (a foreign file, a torn copy) are passed over."""
-    last: dict[str, dict] = {}
-    if path.is_file():
-        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-            try:
-                row = json.loads(line)
-                last[row["name"]] = row
-            except (json.JSONDecodeError, KeyError, TypeError):
-                continue
-    return last
+    return last_rows(path, "name")
 
 
 def _finished(row: dict | None, job: Job, outdir: Path, outputs: dict[str, str]) -> bool:

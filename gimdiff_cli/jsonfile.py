@@ -32,3 +32,17 @@ def json_object_line(line: str, where: str) -> dict:
     if not isinstance(value, dict):
         raise InputError(f"{where}: want a JSON object, found a {type(value).__name__}")
     return value
+
+
+def last_rows(path: Path, key: str) -> dict[str, dict]:
+    """A JSONL manifest -> the last row for each value of `key`; lines that are not such rows (a
+    foreign file, a torn copy, a row without `key`) are passed over. {} when there is no file."""
+    rows: dict[str, dict] = {}
+    if Path(path).is_file():
+        for line in Path(path).read_text(encoding="utf-8", errors="replace").splitlines():
+            try:
+                row = json.loads(line)
+                rows[row[key]] = row
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue
+    return rows

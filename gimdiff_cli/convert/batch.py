@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.jsonfile import last_rows
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 MANIFEST = "manifest.jsonl"
@@ -100,16 +101,7 @@ def load_captions(path: Path) -> dict[str, list[str]]:
 
 def read_manifest(outdir: Path) -> dict[str, dict]:
     """The last row per source of an existing manifest (malformed lines are ignored)."""
-    rows: dict[str, dict] = {}
-    path = outdir / MANIFEST
-    if path.is_file():
-        for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-            try:
-                row = json.loads(line)
-                rows[row["source"]] = row
-            except (json.JSONDecodeError, KeyError, TypeError):
-                continue
-    return rows
+    return last_rows(outdir / MANIFEST, "source")
 
 
 def convert_one(task: tuple[str, str, str, int, float, bool, int]) -> dict:
