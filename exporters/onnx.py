@@ -302,6 +302,8 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
 
     from gimdiff_cli import __version__
     from gimdiff_cli.bundle_index import FORMAT, FORMAT_VERSION, INDEX, bundle_settings, read_index
+    from gimdiff_cli.model_card import INDEX_KEY as MODEL_CARD_KEY
+    from gimdiff_cli.model_card import copy_card
     from gimdiff_cli.models.bundle import load_bundle
     from gimdiff_cli.text.encoders import SentenceText
 
@@ -414,6 +416,9 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
                               "latent_multiple": multiple,
                               "tokenizer": "text_encoder/tokenizer.json" if sentence else "tokenizer/tokenizer.json",
                               "graphs": graphs}}
+        card = copy_card(bundle, tmp)  # the card describes the model, whatever runs it
+        if card is not None:
+            new_index[MODEL_CARD_KEY] = card
         (tmp / INDEX).write_text(json.dumps(new_index, indent=2, sort_keys=True), encoding="utf-8")
         replace_folder(tmp, out)
     except BaseException:

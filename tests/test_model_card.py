@@ -200,7 +200,23 @@ def test_write_card_keeps_the_rest_of_the_index(tmp_path, default):
     after = json.loads((bundle / "gimdiff_bundle.json").read_text())
     assert after == {**before, "model_card": CARD} and not (bundle / EMBEDDINGS).exists()
     assert read_card(bundle).check is None and "prompt check: off (the card has no prompt check)" in info(bundle).stdout
-    assert "model_card" not in bundle_settings(after)  # export and train do not copy the card's files
+    assert "model_card" not in bundle_settings(after)  # settings never name it: its files go with it or not at all
+
+
+def test_an_onnx_export_carries_the_card_and_its_check(tmp_path, default):
+    """`gimdiff export` of a torch bundle with a card: the ONNX bundle has the same card, check on."""
+    pytest.importorskip("torch")
+    from tiny_sd import write_tiny_sd
+    from exporters.onnx import export_onnx
+    from gimdiff_cli.models.init_model import init_model
+
+    card, _ = default
+    bundle, _ = init_model(write_tiny_sd(tmp_path / "sd", "sd21"), tmp_path / "torch", geometry_encoding="patch")
+    write_card(bundle, json.loads(card.path.read_text()), card.check.prototypes)
+    export_onnx(bundle, tmp_path / "onnx")
+    copied = read_card(tmp_path / "onnx")
+    assert copied is not None and copied.data == read_card(bundle).data
+    assert (tmp_path / "onnx" / EMBEDDINGS).read_bytes() == (bundle / EMBEDDINGS).read_bytes()
 
 
 def test_info_json_on_a_gim_is_unchanged(tmp_path):

@@ -30,6 +30,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from gimdiff_cli.models import lockstep
+from gimdiff_cli.models.pixel_head import GeometryPixelHead
 
 __all__ = ["CollaborativeUNet", "CommunicationLayer", "attach_ip_adapter"]
 
@@ -92,6 +93,7 @@ class CollaborativeUNet(nn.Module):
         geometry_cross_attention: bool = False,
         geometry_config: dict | None = None,
         gradient_checkpointing: bool = False,
+        geometry_head: dict | None = None,
     ):
         super().__init__()
         from diffusers import UNet2DConditionModel
@@ -119,8 +121,27 @@ class CollaborativeUNet(nn.Module):
         self.gradient_checkpointing = bool(gradient_checkpointing)
         # New modules follow the base's device; their dtype stays float32 (trainable). `.to()` moves all.
         device = next(base.parameters()).device
+        self.geometry_head: GeometryPixelHead | None = None
+        if geometry_head is not None:
+            self.add_geometry_head(**geometry_head)
         self.geometry.to(device)
         self.communication.to(device)
+
+    def add_geometry_head(self, width: int, patch_size: int, channels: int | None = None,
+                          time_dim: int | None = None) -> GeometryPixelHead:
+        """Grow a zero-initialised pixel head (models/pixel_head.py) onto the geometry branch: the
+        pair's predictions stay what they were until the head is trained. For x0-predicting patch
+        branches only: channels (default geometry_channels / patch_size^2) are pixel channels."""
+        if self.geometry_head is not None:
+            raise ValueError("the geometry branch already has a pixel head")
+        per_pixel = channels if channels is not None else self.geometry_channels // patch_size**2
+        if per_pixel * patch_size**2 != self.geometry_channels:
+            raise ValueError(f"a {patch_size}x{patch_size} pixel head does not fit {self.geometry_channels} geometry "
+                             "channels (want channels x patch_size^2)")
+        emb = time_dim or self.geometry.time_embedding.linear_2.out_features
+        head = GeometryPixelHead(per_pixel, patch_size, width, emb)
+        self.geometry_head = head.to(next(self.geometry.parameters()).device)
+        return self.geometry_head
 
     # -- construction and description ---------------------------------------------------------
 
@@ -137,7 +158,7 @@ class CollaborativeUNet(nn.Module):
         from diffusers import UNet2DConditionModel
 
         required = {"format", "base", "geometry", "geometry_channels", "geometry_cross_attention"}
-        unknown = set(config) - required - {"num_communication_layers"}
+        unknown = set(config) - required - {"num_communication_layers", "geometry_head"}
         missing = required - set(config)
         if config.get("format") != CONFIG_FORMAT or unknown or missing:
             raise ValueError(
@@ -149,6 +170,7 @@ class CollaborativeUNet(nn.Module):
             geometry_channels=config["geometry_channels"],
             geometry_cross_attention=config["geometry_cross_attention"],
             geometry_config=config["geometry"],
+            geometry_head=config.get("geometry_head"),
             **kwargs,
         )
         if len(pair.communication) != config.get("num_communication_layers", len(pair.communication)):
@@ -171,11 +193,13 @@ class CollaborativeUNet(nn.Module):
             "geometry_channels": self.geometry_channels,
             "geometry_cross_attention": self.geometry_cross_attention,
             "num_communication_layers": len(self.communication),
+            **({"geometry_head": self.geometry_head.config} if self.geometry_head is not None else {}),
         }
 
     def trainable_parameters(self) -> list[nn.Parameter]:
-        """The parameters training updates: the geometry branch and the communication layers."""
-        return list(self.geometry.parameters()) + list(self.communication.parameters())
+        """The parameters training updates: the geometry branch (and its pixel head) and the exchange."""
+        head = list(self.geometry_head.parameters()) if self.geometry_head is not None else []
+        return list(self.geometry.parameters()) + head + list(self.communication.parameters())
 
     def train(self, mode: bool = True) -> "CollaborativeUNet":
         """Set train/eval mode; the frozen base always stays in eval mode."""
@@ -245,6 +269,7 @@ class CollaborativeUNet(nn.Module):
 
         if base.config.center_input_sample:
             sample_albedo = 2 * sample_albedo - 1.0
+        noisy_geometry = sample_geometry  # what the pixel head sees, as the caller gave it
         if geo.config.center_input_sample:
             sample_geometry = 2 * sample_geometry - 1.0
 
@@ -285,8 +310,11 @@ class CollaborativeUNet(nn.Module):
         if next(step.comms, None) is not None:
             raise RuntimeError("internal error: not every communication layer was used")
 
-        # 6. post-process
-        return self._post_process(base, hb), self._post_process(geo, hg)
+        # 6. post-process (and the geometry branch's pixel head, when it has one)
+        pred_g = self._post_process(geo, hg)
+        if self.geometry_head is not None:
+            pred_g = self.geometry_head(pred_g, noisy_geometry, step.emb_g)
+        return self._post_process(base, hb), pred_g
 
 
 def attach_ip_adapter(pair: CollaborativeUNet, state_dict: dict | list[dict], scale: float = 1.0) -> None:

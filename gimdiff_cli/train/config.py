@@ -94,6 +94,9 @@ class StageConfig:
     weight_decay: float = 0.01
     # Clip the global gradient norm to this (0 turns clipping off): guards the zero-init exchange.
     grad_clip: float = 1.0
+    # pair stages of patch-encoded runs: grow a zero-initialised pixel head of this width onto the
+    # geometry branch as the stage starts, if it has none (models/pixel_head.py); 0: none.
+    geometry_head: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in STAGE_KINDS:
@@ -103,6 +106,9 @@ class StageConfig:
         for name in ("resolution", "batch_size", "steps", "grad_accum"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: want >= 1, got {getattr(self, name)}")
+        if self.geometry_head < 0 or (self.geometry_head and self.kind != "pair"):
+            raise ValueError(f"geometry_head: want a width >= 0, on pair stages only (kind {self.kind!r}), "
+                             f"got {self.geometry_head}")
         if self.warmup < 0 or self.lr <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError(f"warmup, weight_decay, grad_clip want >= 0 and lr > 0: got warmup={self.warmup}, "
                              f"lr={self.lr}, weight_decay={self.weight_decay}, grad_clip={self.grad_clip}")

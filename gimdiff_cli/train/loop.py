@@ -162,6 +162,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
         if [s["kind"] for s in state["config"]["stages"]][: state["stage"] + 1] != kinds[: state["stage"] + 1]:
             raise InputError(f"{latest}: the run's stages were {[s['kind'] for s in state['config']['stages']]}, "
                              f"the config now has {kinds}: resume with the run's stages")
+        stages.grow(models, cfg.stages[: state["stage"] + 1], cfg.seed)
         stages.load_mutable_weights(models, weights, str(latest))
         for name in stages.VAE_KINDS.values():  # checkpoints before albedo_vae stages existed hold no albedo entry
             if name in state:
@@ -212,6 +213,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     factor = stages.vae_scale_factor(models.geometry_vae.config)
     if stage.resolution % factor:
         raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
+    stages.grow(models, cfg.stages[: i + 1], cfg.seed)
     objective = stages.objective(stage.kind, models)
     stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
     named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]

@@ -4,7 +4,7 @@
 |--------|----------------------------------------|---------------------------------|------|
 | `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
 | `albedo_vae` | `albedo_vae`                     | everything else                 | `albedo_vae_loss` on the albedo atlas (bases made from scratch only) |
-| `pair` | `pair.geometry`, `pair.communication`  | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed; an x0-predicting geometry branch (patch codec) has MSE to x0 weighted by `sample_loss_weight` |
+| `pair` | `pair.geometry`, `pair.geometry_head`, `pair.communication` | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed; an x0-predicting geometry branch (patch codec) has MSE to x0 weighted by `sample_loss_weight` |
 | `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
 
 Each stage is an `nn.Module` objective (what DDP wraps) whose `forward(**inputs)` returns
@@ -26,11 +26,12 @@ from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim.coords import model_channels
 from gimdiff_cli.models.albedo_vae import albedo_vae_loss
 from gimdiff_cli.models.geometry_vae import geometry_vae_loss, latent_shape, vae_scale_factor
+from gimdiff_cli.models.patch_codec import is_patch_config
 from gimdiff_cli.sampling.schedule import PREDICTION_TYPES, Schedule, prediction_target
 from gimdiff_cli.train.cache import FrozenEncodings
 
-TRAINED = {"vae": ("geometry_vae",), "albedo_vae": ("albedo_vae",), "pair": ("pair.geometry", "pair.communication"),
-           "base": ("pair.base",)}
+TRAINED = {"vae": ("geometry_vae",), "albedo_vae": ("albedo_vae",),
+           "pair": ("pair.geometry", "pair.geometry_head", "pair.communication"), "base": ("pair.base",)}
 PARTS = {"vae": ("positions", "mask", "kl"), "albedo_vae": ("albedo", "kl"), "pair": ("albedo", "geometry"),
          "base": ("albedo",)}
 VAE_KINDS = {"vae": "geometry_vae", "albedo_vae": "albedo_vae"}  # stage kind -> the VAE it trains
@@ -59,7 +60,12 @@ class Models:
     def module(self, name: str) -> nn.Module:
         """A trained module by its checkpoint prefix (TRAINED)."""
         return {"geometry_vae": self.geometry_vae, "albedo_vae": self.albedo_vae, "pair.geometry": self.pair.geometry,
-                "pair.communication": self.pair.communication, "pair.base": self.pair.base}[name]
+                "pair.geometry_head": self.pair.geometry_head, "pair.communication": self.pair.communication,
+                "pair.base": self.pair.base}[name]
+
+    def modules(self, kind: str) -> list[tuple[str, nn.Module]]:
+        """(prefix, module) of what a `kind` stage trains that this run has (a pixel head only once grown)."""
+        return [(p, self.module(p)) for p in TRAINED[kind] if self.module(p) is not None]
 
     @property
     def vaes(self) -> dict[str, nn.Module]:
@@ -94,8 +100,8 @@ def open_models(bundle: Path, device: torch.device) -> Models:
 def mutable_weights(models: Models, kinds) -> dict[str, torch.Tensor]:
     """The state of every module a stage of `kinds` trains, keyed `prefix.name` (for checkpoints)."""
     out = {}
-    for prefix in sorted({p for k in kinds for p in TRAINED[k]}):
-        for name, t in models.module(prefix).state_dict().items():
+    for prefix, module in sorted({pm for k in kinds for pm in models.modules(k)}, key=lambda pm: pm[0]):
+        for name, t in module.state_dict().items():
             out[f"{prefix}.{name}"] = t
     return out
 
@@ -109,7 +115,34 @@ def load_mutable_weights(models: Models, weights: dict[str, torch.Tensor], sourc
             raise InputError(f"{source}: unexpected tensor {key!r} (not a gimdiff training checkpoint?)")
         groups.setdefault(prefix, {})[key[len(prefix) + 1:]] = t
     for prefix, state in groups.items():
+        if models.module(prefix) is None:  # a pixel head that no stage of this config grows
+            raise InputError(f"{source}: holds {prefix}.* weights, but no stage of the config adds a {prefix}")
         models.module(prefix).load_state_dict(state, strict=True)
+
+
+def grow(models: Models, stage_configs, seed: int) -> None:
+    """Give the pair what stages `stage_configs` (in run order) add to it: a pixel head for the
+    geometry branch (`geometry_head: WIDTH`, models/pixel_head.py), zero-initialised, so a stage that
+    grows one starts from the pair's exact predictions. Called as each stage starts and, on resume,
+    for the stages already run, before their weights load; the new weights come from (seed, stage),
+    never from the global RNG, so a resumed run grows the same head."""
+    for i, stage in enumerate(stage_configs):
+        width = getattr(stage, "geometry_head", 0)
+        if not width:
+            continue
+        head = models.pair.geometry_head
+        if head is not None:
+            if head.width != width:
+                raise InputError(f"stages.{i}: geometry_head {width}, but the pair already has a pixel head of "
+                                 f"width {head.width}")
+            continue
+        codec = models.geometry_vae.config
+        if not is_patch_config(codec) or models.geometry_prediction != "sample":
+            raise InputError(f"stages.{i}: geometry_head needs the patch geometry encoding (x0 prediction), this run's "
+                             "geometry encoding is a VAE")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed * 1000 + i)
+            models.pair.add_geometry_head(width, int(codec.patch_size))
 
 
 # Frozen modules a stage only runs forward (the geometry codec never: positions stay float32).
@@ -210,8 +243,8 @@ class BaseObjective(nn.Module):
 def objective(kind: str, models: Models) -> nn.Module:
     """The stage's objective with exactly its trained modules requiring grad (all in train mode)."""
     models.freeze_all()
-    for prefix in TRAINED[kind]:
-        models.module(prefix).requires_grad_(True).train()
+    for _, module in models.modules(kind):
+        module.requires_grad_(True).train()
     if kind == "vae":
         if not list(models.geometry_vae.parameters()):
             raise InputError(f"{models.bundle}: a `vae` stage trains the geometry VAE, but this bundle's geometry "

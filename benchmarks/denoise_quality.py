@@ -1,0 +1,192 @@
+"""How well a model's geometry branch denoises real GIMs, one network call at a time.
+
+    python benchmarks/denoise_quality.py [--model TORCH_BUNDLE] [--timesteps 20,39,150,300,500,700,900]
+        [--one-step 39,150,400] [--objects 48] [--work DIR] [--smooth N] [--json OUT.json]
+
+Sampling ends on the x0 the pair predicts at its last step (t = 39 for 25 trailing steps), so the
+x0 of a single call bounds the surface detail any sample can have. Two tables:
+
+- **x0 error by noise level**: `--objects` training GIMs (runs/default/gims, a fixed random
+  choice), each with its first caption; both latents noised to t (one seed per t), one pair call;
+  the geometry x0 decoded and turned into a GIM as generation does. Position error inside both
+  masks in neighbour spacings (the median 3D distance between 4-neighbour pixels of a chart,
+  shape_metrics.neighbour_spacing) and mask IoU, against the noisy input's own x_t / alpha
+  (`naive`, below t = 500 only) and a 3 x 3 box filter of it inside the true mask (`box`): a
+  denoiser that is no better than the box filter has learnt nothing local.
+- **one-step set metrics**: the floor set of benchmarks/shape_quality.py (synth seed 2, converted at
+  64 px with 4-pixel gaps, reported prompts as captions) noised to t and denoised in one call,
+  extracted with the model's smoothing, scored against the references (seed 1) by 1-NNA, COV, MMD
+  and the mesh statistics, exactly as shape_quality.py scores samples. It separates what local
+  error costs (one step from t = 39 still knows the layout) from what the sampler's trajectory
+  adds (compare shape_quality.py's samples).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, table  # noqa: E402  (sets one thread per library before numpy)
+
+import numpy as np  # noqa: E402
+
+import shape_quality as sq  # noqa: E402
+from gimdiff_cli import shape_metrics as sm  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def to_gims(codec, latents, azimuth: str) -> list:
+    """Geometry latents (B, C, h, w) -> GIMs (grey albedo), decoded as generation decodes."""
+    import torch
+
+    from gimdiff_cli.generate import to_gim
+
+    with torch.no_grad():
+        images = codec.decode(latents).sample.permute(0, 2, 3, 1).numpy()
+    grey = np.full(images.shape[1:3] + (3,), 128, np.uint8)
+    return [to_gim(grey, image, azimuth, meta={}) for image in images]
+
+
+def encode(bundle, paths, captions, resolution: int, azimuth: str):
+    """GIM files -> (geometry latents, scaled albedo latents, text context), as training makes them
+    (posterior means)."""
+    import torch
+
+    from gimdiff_cli.train.data import unrotated_arrays
+
+    arrays = [unrotated_arrays(p, resolution, azimuth) for p in paths]
+    geometry = torch.from_numpy(np.stack([g for g, _ in arrays]))
+    albedo = torch.from_numpy(np.stack([a for _, a in arrays]))
+    vae = bundle.albedo_vae
+    shift = vae.config.get("shift_factor", None) or 0.0
+    with torch.no_grad():
+        zg = bundle.geometry_vae.encode(geometry).latent_dist.mean
+        za = (vae.encode(albedo).latent_dist.mean - shift) * float(vae.config.scaling_factor)
+        ctx = bundle.text.encode(list(captions)).float()
+    return zg, za, ctx
+
+
+def one_call(bundle, schedule, zg, za, ctx, t: int):
+    """Both latents noised to t (seeded by t), one pair call -> (x_t geometry, x0 geometry)."""
+    import torch
+
+    a, s = schedule.alpha_sigma(t)
+    g = torch.Generator().manual_seed(t)
+    xa = a * za + s * torch.randn(za.shape, generator=g)
+    xg = a * zg + s * torch.randn(zg.shape, generator=g)
+    with torch.no_grad():
+        _, x0 = bundle.pair(xa, xg, torch.full((len(zg),), t), ctx)
+    return xg, x0
+
+
+def box_filtered(codec, xg, truth_latents, alpha: float):
+    """The 3 x 3 mean of x_t / alpha inside the true mask, with the true mask (an oracle box filter)."""
+    import torch
+    import torch.nn.functional as F
+
+    p = int(codec.config.patch_size)
+    naive, truth = F.pixel_shuffle(xg / alpha, p), F.pixel_shuffle(truth_latents, p)
+    inside = (truth[:, -1:] > 0).float()
+    total = F.avg_pool2d(naive[:, :-1] * inside, 3, 1, 1, divisor_override=1)
+    count = F.avg_pool2d(inside, 3, 1, 1, divisor_override=1).clamp_min(1)
+    return F.pixel_unshuffle(torch.cat([total / count, truth[:, -1:]], dim=1), p)
+
+
+def errors(truth: list, back: list) -> tuple[float, float]:
+    """Mean position error (neighbour spacings) inside both masks and mean mask IoU."""
+    err, iou = [], []
+    for t, b in zip(truth, back):
+        both = t.mask & b.mask
+        spacing = sm.neighbour_spacing(t.xyz, t.mask, t.chart)
+        err.append(np.linalg.norm(t.xyz[both] - b.xyz[both], axis=1).mean() / spacing if both.any() else np.nan)
+        iou.append(sm.mask_iou(t.mask, b.mask))
+    return float(np.nanmean(err)), float(np.mean(iou))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=REPO / "gimdiff_cli" / "assets" / "default_model" / "torch",
+                    help="torch bundle with a patch geometry codec (default: the embedded model's torch form)")
+    ap.add_argument("--data", type=Path, default=REPO / "runs" / "default" / "gims",
+                    help="the training GIMs (python -m gimdiff_cli.train.default_data runs/default)")
+    ap.add_argument("--timesteps", default="20,39,150,300,500,700,900")
+    ap.add_argument("--one-step", default="39,150,400", help="timesteps of the one-step set metrics ('' skips them)")
+    ap.add_argument("--objects", type=int, default=48)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/sqwork"), help="shape_quality.py's cache folder")
+    ap.add_argument("--smooth", type=int, help="extraction smoothing of the one-step GIMs (default: the bundle's)")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.models.patch_codec import is_patch_config
+    from gimdiff_cli.sampling.schedule import Schedule
+    from gimdiff_cli.synth.categories import CATEGORIES
+    from gimdiff_cli.train.data import read_items
+
+    bundle = load_bundle(args.model)
+    if not is_patch_config(bundle.geometry_vae.config):
+        sys.exit(f"{args.model}: its geometry encoding is a VAE; this benchmark reads x0 from patch bundles")
+    schedule = Schedule.from_config(bundle.scheduler_config)
+    azimuth = bundle.index.get("geometry", {}).get("azimuth", "cossin")
+    resolution = int(bundle.index.get("defaults", {}).get("resolution", 64))
+    smooth = args.smooth if args.smooth is not None else int(bundle.index.get("defaults", {}).get("smooth", 0))
+    doc = {"machine": machine(), "model": str(args.model), "x0": [], "one_step": []}
+
+    items = read_items(args.data)
+    pick = np.random.default_rng(0).choice(len(items), min(args.objects, len(items)), replace=False)
+    zg, za, ctx = encode(bundle, [items[i].path for i in pick], [items[i].captions[0] for i in pick],
+                         resolution, azimuth)
+    truth = to_gims(bundle.geometry_vae, zg, azimuth)
+    rows = []
+    for t in map(int, args.timesteps.split(",")):
+        alpha, sigma = schedule.alpha_sigma(t)
+        xg, x0 = one_call(bundle, schedule, zg, za, ctx, t)
+        model = errors(truth, to_gims(bundle.geometry_vae, x0, azimuth))
+        naive = box = (np.nan, np.nan)
+        if t < 500:
+            naive = errors(truth, to_gims(bundle.geometry_vae, xg / alpha, azimuth))
+            box = errors(truth, to_gims(bundle.geometry_vae, box_filtered(bundle.geometry_vae, xg, zg, alpha), azimuth))
+        doc["x0"].append({"t": t, "sigma_over_alpha": sigma / max(alpha, 1e-12), "model": model, "naive": naive,
+                          "box": box})
+        rows.append([t, f"{sigma / alpha:.3f}" if alpha > 0 else "inf", f"{model[0]:.2f}", f"{model[1]:.1%}",
+                     f"{naive[0]:.2f}", f"{box[0]:.2f}"])
+    print(f"machine: {machine()}\nmodel: {args.model}; {len(pick)} training objects\n")
+    print(table(["t", "sigma / alpha", "x0 error (spacings)", "x0 mask IoU", "x_t / alpha error", "3x3 box error"],
+                rows))
+
+    if args.one_step:
+        categories = list(CATEGORIES)
+        refs = sq.references(sq.synth_set(args.work, sq.REF_SEED, categories, 12, resolution, 4), 2048)
+        floor = sq.synth_set(args.work, sq.FLOOR_SEED, categories, 12, resolution, 4)
+        rows = []
+        for t in map(int, args.one_step.split(",")):
+            per = []
+            for c in categories:
+                prompts = sq.prompts_for(c)
+                zg_c, za_c, ctx_c = encode(bundle, [npz for _, npz in floor[c]],
+                                           [prompts[k % len(prompts)] for k in range(len(floor[c]))], resolution,
+                                           azimuth)
+                _, x0 = one_call(bundle, schedule, zg_c, za_c, ctx_c, t)
+                scored = [sq.score_gim(g, {"smooth": smooth}, 2048, k)
+                          for k, g in enumerate(to_gims(bundle.geometry_vae, x0, azimuth))]
+                per.append({**sq.set_scores([s[0] for s in scored], refs[c]["clouds"], 2048),
+                            **sq.summary([s[1] for s in scored])})
+            mean = {k: float(np.nanmean([p[k] for p in per])) for k in per[0]}
+            doc["one_step"].append({"t": t, **mean})
+            rows.append([t, f"{mean['1-NNA']:.1%}", f"{mean['COV']:.1%}", f"{mean['MMD'] * 1e3:.2f}",
+                         f"{mean['long']:.1%}", f"{mean['angle']:.1f}", f"{mean['components']:.1f}"])
+        print(f"\n### one step from the floor set (mean over {len(categories)} categories; extraction smooth={smooth})\n")
+        print(table(["t", "1-NNA", "COV", "MMD (CD x 1e3)", "long-face share", "face angle (deg)", "mask components"],
+                    rows))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
+        print(f"\njson: {args.json}")
+
+
+if __name__ == "__main__":
+    main()
