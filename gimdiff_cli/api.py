@@ -62,13 +62,14 @@ class MeshOptions:
     smooth: int | None = None           # within-chart smoothing iterations before triangulating; None: the
                                         # model's default for a generated GIM (bundle defaults.smooth), else 0
     max_edge_ratio: float = 16.0        # the jump guard K (mesh.triangulate.DEFAULT_MAX_EDGE_RATIO); 0 = off
+    diagonal: str = "crease"            # how 2x2 blocks split (mesh.triangulate.DIAGONALS; DEFAULT_DIAGONAL)
 
     def extract_kwargs(self, default_smooth: int = 0) -> dict:
         """-> keyword arguments of `gimdiff_cli.mesh.extract_mesh`; `default_smooth` stands in for
         smooth None."""
         crease = None if self.crease_angle is None or self.crease_angle >= 180 else float(self.crease_angle)
         return {"merge_parts": self.merge_parts, "stitch": self.stitch, "crease_angle": crease,
-                "max_faces": self.max_faces, "max_edge_ratio": self.max_edge_ratio,
+                "max_faces": self.max_faces, "max_edge_ratio": self.max_edge_ratio, "diagonal": self.diagonal,
                 "smooth": default_smooth if self.smooth is None else self.smooth}
 
 

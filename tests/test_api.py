@@ -49,13 +49,15 @@ def test_import_and_the_api_names_load_nothing_heavy():
 
 def test_mesh_options_have_the_defaults_of_the_commands():
     from gimdiff_cli.cli.extract import extract
-    from gimdiff_cli.mesh.triangulate import DEFAULT_MAX_EDGE_RATIO
+    from gimdiff_cli.mesh.triangulate import DEFAULT_DIAGONAL, DEFAULT_MAX_EDGE_RATIO, DIAGONALS
 
     options = gimdiff_cli.MeshOptions()
     flags = extract.make_context("extract", ["m.npz", "-o", "m.glb"]).params  # what a bare command line gives
-    for name in ("merge_parts", "stitch", "crease_angle", "max_faces", "max_edge_ratio"):
+    for name in ("merge_parts", "stitch", "crease_angle", "max_faces", "max_edge_ratio", "diagonal"):
         assert getattr(options, name) == flags[name], name
-    assert options.max_edge_ratio == DEFAULT_MAX_EDGE_RATIO
+    assert options.max_edge_ratio == DEFAULT_MAX_EDGE_RATIO and options.diagonal == DEFAULT_DIAGONAL
+    choices = next(p for p in extract.params if p.name == "diagonal").type.choices
+    assert tuple(choices) == DIAGONALS
     assert options.smooth is None and options.extract_kwargs()["smooth"] == flags["smooth"] == 0
     assert options.extract_kwargs(default_smooth=2)["smooth"] == 2
     assert gimdiff_cli.MeshOptions(crease_angle=180).extract_kwargs()["crease_angle"] is None

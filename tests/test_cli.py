@@ -149,11 +149,14 @@ def test_smooth_and_jump_guard_options_reach_the_extractor(tmp_path, monkeypatch
     plain = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "a.glb")])
     assert plain.exit_code == 0, plain.output
     smooth = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "b.glb"),
-                                  "--smooth", "2", "--max-edge-ratio", "0"])
+                                  "--smooth", "2", "--max-edge-ratio", "0", "--diagonal", "shorter"])
     assert smooth.exit_code == 0, smooth.output
-    assert [(kw["smooth"], kw["max_edge_ratio"]) for kw in seen] == [(0, DEFAULT_MAX_EDGE_RATIO), (2, 0.0)]
+    assert [(kw["smooth"], kw["max_edge_ratio"], kw["diagonal"]) for kw in seen] == \
+        [(0, DEFAULT_MAX_EDGE_RATIO, "crease"), (2, 0.0, "shorter")]
     assert (tmp_path / "a.glb").read_bytes() != (tmp_path / "b.glb").read_bytes(), "smoothing moved vertices"
     assert runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "c.glb"), "--smooth", "-1"]).exit_code == 2
+    bad = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "d.glb"), "--diagonal", "diagonal"])
+    assert bad.exit_code == 2 and "'diagonal' is not one of" in bad.output and not (tmp_path / "d.glb").exists()
 
 
 def test_generate_takes_smooth_from_the_bundle_unless_given(tmp_path, monkeypatch):

@@ -38,7 +38,7 @@ def output_suffix(allowed: tuple[str, ...], beside: bool = False):
 
 def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: bool = False):
     """The options every command that writes a mesh shares: parts, stitching, normals, budget,
-    smoothing, the jump guard and the preview picture. Read them back with `mesh_settings`.
+    smoothing, the jump guard, the diagonal rule and the preview picture. Read them back with `mesh_settings`.
     `smooth_default` None leaves --smooth unset unless given (generate takes the bundle's);
     `preview_beside` lets --preview come without a path (the value is then BESIDE)."""
     if command is None:
@@ -58,6 +58,10 @@ def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: b
         click.option("--max-edge-ratio", default=16.0,  # mesh.triangulate.DEFAULT_MAX_EDGE_RATIO (a test checks)
                      show_default=True, type=click.FloatRange(0, None), metavar="K",
                      help="Drop faces with an edge over K times the chart's median pixel spacing (jumps; 0 = off)."),
+        # The choices and default are mesh.triangulate's DIAGONALS and DEFAULT_DIAGONAL (a test checks).
+        click.option("--diagonal", default="crease", show_default=True,
+                     type=click.Choice(["fixed", "shorter", "longer", "planar", "crease"]),
+                     help="How each 2x2 pixel block is split into two triangles (docs/mesh.md)."),
         click.option("--preview", type=click.Path(dir_okay=False), callback=output_suffix((".png",), preview_beside),
                      **beside,
                      help="Also write a PNG: albedo atlas | textured render | clay render"
@@ -75,7 +79,8 @@ def mesh_settings(options: dict) -> tuple[dict, str | None, float]:
     crease = options.pop("crease_angle")
     extract = {"merge_parts": options.pop("merge_parts"), "stitch": options.pop("stitch"),
                "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces"),
-               "smooth": options.pop("smooth"), "max_edge_ratio": options.pop("max_edge_ratio")}
+               "smooth": options.pop("smooth"), "max_edge_ratio": options.pop("max_edge_ratio"),
+               "diagonal": options.pop("diagonal")}
     return extract, options.pop("preview"), options.pop("explode")
 
 
