@@ -3,8 +3,8 @@
     python benchmarks/denoise_quality.py [--model TORCH_BUNDLE] [--timesteps 20,39,150,300,500,700,900]
         [--one-step 39,150,400] [--objects 48] [--work DIR] [--smooth N] [--json OUT.json]
 
-Sampling ends on the x0 the pair predicts at its last step (t = 39 for 25 trailing steps), so the
-x0 of a single call bounds the surface detail any sample can have. Two tables:
+Sampling ends on the x0 the pair predicts at its last step (t = 39 of 25 trailing steps, 49 of
+20), so the x0 of a single call bounds the surface detail any sample can have. Two tables:
 
 - **x0 error by noise level**: `--objects` training GIMs (runs/default/gims, a fixed random
   choice), each with its first caption; both latents noised to t (one seed per t), one pair call;
