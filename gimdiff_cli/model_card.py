@@ -202,18 +202,13 @@ def copy_card(src: str | os.PathLike, dst: str | os.PathLike) -> str | None:
     """Copy the card `src`'s index names (and its prototypes) into the folder `dst`, which is being
     written (an export: its index comes last, from the caller). Returns the index entry to give
     `dst` ("model_card.json"), or None when `src` has no card. A bad card raises InputError."""
-    from gimdiff_cli.bundle_index import read_index
-
-    src, dst = Path(src), Path(dst)
-    name = read_index(src).get(INDEX_KEY)
-    if name is None:
+    card = read_card(src)  # validated before it is copied
+    if card is None:
         return None
-    read_card(src)  # validated before it is copied
-    data = read_json_object(src / str(name))
-    shutil.copyfile(src / str(name), dst / CARD)
-    spec = data.get("prompt_check")
+    shutil.copyfile(card.path, Path(dst) / CARD)
+    spec = card.data.get("prompt_check")
     if spec is not None:
-        shutil.copyfile((src / str(name)).parent / spec["embeddings"], dst / spec["embeddings"])
+        shutil.copyfile(card.path.parent / spec["embeddings"], Path(dst) / spec["embeddings"])
     return CARD
 
 

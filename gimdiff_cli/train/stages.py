@@ -127,7 +127,7 @@ def grow(models: Models, stage_configs, seed: int) -> None:
     for the stages already run, before their weights load; the new weights come from (seed, stage),
     never from the global RNG, so a resumed run grows the same head."""
     for i, stage in enumerate(stage_configs):
-        width = getattr(stage, "geometry_head", 0)
+        width = stage.geometry_head
         if not width:
             continue
         head = models.pair.geometry_head
