@@ -173,3 +173,70 @@ def test_a_patch_bundle_exports_to_onnx_and_generates_the_same(patch_bundle, tmp
     assert (a.mask != b.mask).mean() < 0.01
     both = a.mask & b.mask
     assert both.any() and np.abs(a.xyz[both] - b.xyz[both]).max() < 1e-3
+
+
+def test_a_scaled_patch_encoding_trains_on_scaled_x0_and_decodes_back(tmp_path):
+    """base.geometry_scale: the codec multiplies the patches before diffusion (input scaling); the
+    loss is still on model-space x0 (weights divided by the scale squared), and both backends
+    divide it out again when decoding."""
+    from exporters.onnx import export_onnx
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.runtime import open_backend
+    from gimdiff_cli.train import stages
+
+    scale = 0.25
+    bundle, _ = init_model(write_tiny_sd(tmp_path / "sd", "sd21"), tmp_path / "bundle", geometry_encoding="patch",
+                           geometry_scale=scale)
+    models = stages.open_models(bundle, torch.device("cpu"))
+    assert models.geometry_vae.config.scaling_factor == scale
+    t = torch.tensor([999, 500, 0])
+    gim = grid_gim(16, 16, chart_cols=2, gap=2)
+    geometry = model_space_input(gim)
+    batch = {"geometry": geometry.repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
+             "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
+    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
+    z = models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
+    assert torch.equal(inputs["target_g"], z * scale)
+    assert float(inputs["target_g"].abs().max()) == pytest.approx(scale)  # the +-1 mask, scaled
+    unscaled = (1.0 / (1.0 - torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64)[t])).clamp_max(
+        stages.SAMPLE_LOSS_CAP)
+    assert torch.allclose(inputs["weight_g"], (unscaled / scale**2).float())
+
+    export_onnx(bundle, tmp_path / "onnx")
+    albedo = torch.zeros(1, int(models.pair.base.config.in_channels), *z.shape[-2:])
+    x = torch.cat([albedo, z[:1] * scale], dim=1)
+    for backend, latent in ((open_backend(bundle), x), (open_backend(tmp_path / "onnx"), x.numpy())):
+        _, decoded = backend.decode(latent)
+        inside = gim.mask
+        assert np.allclose(decoded[0][..., -1], np.where(inside, 1.0, -1.0), atol=1e-3)
+        assert np.allclose(decoded[0][inside][:, :-1], geometry[0, :-1].permute(1, 2, 0).numpy()[inside], atol=1e-3)
+
+
+def test_a_geometry_scale_is_for_patches_only(tmp_path):
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.train.config import BaseModelConfig
+
+    with pytest.raises(ValueError, match="only for geometry_encoding 'patch'"):
+        BaseModelConfig(path="x", geometry_scale=0.5)
+    with pytest.raises(ValueError, match="positive"):
+        BaseModelConfig(path="x", geometry_encoding="patch", geometry_scale=0.0)
+    assert BaseModelConfig(path="x", geometry_encoding="patch", geometry_scale=0.5).geometry_scale == 0.5
+    with pytest.raises(InputError, match="patch encoding only"):
+        init_model(write_tiny_sd(tmp_path / "sd", "sd21"), tmp_path / "b", geometry_scale=0.5)
+
+
+def test_init_model_cli_takes_a_geometry_scale(tmp_path):
+    from click.testing import CliRunner
+
+    from gimdiff_cli.cli import main
+
+    sd = write_tiny_sd(tmp_path / "sd", "sd21")
+    runner = CliRunner()
+    out = runner.invoke(main, ["init-model", "--base", str(sd), "-o", str(tmp_path / "b"), "--geometry-encoding",
+                               "patch", "--geometry-scale", "0.5"])
+    assert out.exit_code == 0, out.output
+    assert json.loads((tmp_path / "b" / "geometry_vae" / "config.json").read_text())["scaling_factor"] == 0.5
+    bad = runner.invoke(main, ["init-model", "--base", str(sd), "-o", str(tmp_path / "c"), "--geometry-scale", "0.5"])
+    assert bad.exit_code != 0 and "patch encoding only" in bad.output and not (tmp_path / "c").exists()
+    assert runner.invoke(main, ["init-model", "--base", str(sd), "-o", str(tmp_path / "d"), "--geometry-encoding",
+                                "patch", "--geometry-scale", "0"]).exit_code == 2

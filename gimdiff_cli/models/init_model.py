@@ -56,15 +56,21 @@ GEOMETRY_ENCODINGS = ("vae", "patch")
 
 def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_channels: int = 4,
                geometry_cross_attention: bool = False, seed: int = 0,
-               geometry_encoding: str = "vae") -> tuple[Path, list[str]]:
+               geometry_encoding: str = "vae", geometry_scale: float = 1.0) -> tuple[Path, list[str]]:
     """Build and save the bundle; returns (bundle path, warnings).
 
     geometry_encoding: "vae" (the paper's: a fresh geometry VAE shaped like the base's, trained by
     a `vae` stage, latent_channels of them, the geometry UNet predicting what the base predicts) or
     "patch" (models/patch_codec.py: lossless space-to-depth patches of the base VAE's factor,
-    latent_channels ignored, the geometry UNet predicting the clean sample)."""
+    latent_channels ignored, the geometry UNet predicting the clean sample).
+    geometry_scale: the patch codec's scaling_factor (patch values x scale before diffusion; 1 keeps
+    them in [-1, 1]); a geometry VAE measures its own scale when trained."""
     if geometry_encoding not in GEOMETRY_ENCODINGS:
         raise InputError(f"geometry encoding {geometry_encoding!r}: want one of {', '.join(GEOMETRY_ENCODINGS)}")
+    if not geometry_scale > 0:
+        raise InputError(f"geometry scale {geometry_scale}: want a positive number")
+    if geometry_scale != 1.0 and geometry_encoding != "patch":
+        raise InputError("a geometry scale is for the patch encoding only (a geometry VAE measures its own)")
     import torch
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -94,7 +100,8 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     factor = vae_scale_factor(albedo_vae.config)
     torch.manual_seed(seed)  # the fresh geometry branch and VAE are reproducible
     if geometry_encoding == "patch":
-        geometry_vae = PatchGeometryCodec(in_channels=position_channels + 1, patch_size=factor)
+        geometry_vae = PatchGeometryCodec(in_channels=position_channels + 1, patch_size=factor,
+                                          scaling_factor=float(geometry_scale))
     else:
         geometry_vae = make_geometry_vae(dict(albedo_vae.config), geometry_channels=position_channels,
                                          latent_channels=latent_channels)

@@ -25,8 +25,14 @@ marked inside getting a position from nowhere (a long face) has no target to lea
 
 **No posterior.** `encode` returns a DiagonalGaussianDistribution with zero std (diffusers'
 `deterministic=True`), so training code written for a VAE (posterior mean + std x eps) runs
-unchanged and draws exactly the encoding. The latent scale stays 1: positions lie in [-1, 1] and
-the mask is +-1, the range pixel-space diffusion models use.
+unchanged and draws exactly the encoding. Positions lie in [-1, 1] and the mask is +-1, the
+range pixel-space diffusion models use; `scaling_factor` (1 unless `init-model --geometry-scale`
+sets it) multiplies them before diffusion, as a VAE's does. Below 1 it lowers the patches'
+signal-to-noise ratio at every timestep by its square (input scaling, Chen 2023, "On the
+importance of noise scheduling for diffusion models"): a 4x4 patch of a smooth surface is so
+redundant that at scale 1 a chart layout is still legible at t = 900 of 1000 (one call on a
+noised real GIM recovers its mask at IoU 0.69), the second of 20 sampling steps
+(docs/default-model.md).
 
 The model that denoises these latents predicts the clean sample (x0), not v: for patches of
 pixels, v-prediction learned nothing usable in a prototype, x0-prediction did (issue 14; Li and

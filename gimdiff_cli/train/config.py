@@ -10,6 +10,7 @@ No torch here: a config is checked before anything heavy loads.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -63,10 +64,19 @@ class BaseModelConfig:
     # Only for an SD folder: "vae" (the paper's geometry VAE, trained by a `vae` stage) or "patch"
     # (lossless pixel patches, nothing to train; the default model's, docs/default-model.md).
     geometry_encoding: str = "vae"
+    # Only for the patch encoding: patch values (positions in [-1, 1], mask +-1) are multiplied by
+    # this before diffusion (the codec's scaling_factor), which lowers their signal-to-noise ratio at
+    # every timestep by its square (input scaling, Chen 2023): a 4x4 patch of a smooth surface is so
+    # redundant that at scale 1 its layout is legible at t = 900 (docs/default-model.md).
+    geometry_scale: float = 1.0
 
     def __post_init__(self):
         if self.geometry_encoding not in ("vae", "patch"):
             raise ValueError(f"geometry_encoding: want 'vae' or 'patch', got {self.geometry_encoding!r}")
+        if not (self.geometry_scale > 0 and math.isfinite(self.geometry_scale)):
+            raise ValueError(f"geometry_scale: want a positive number, got {self.geometry_scale!r}")
+        if self.geometry_scale != 1.0 and self.geometry_encoding != "patch":
+            raise ValueError("geometry_scale: only for geometry_encoding 'patch' (a geometry VAE measures its own scale)")
 
 
 @dataclass(frozen=True)

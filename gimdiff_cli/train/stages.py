@@ -288,14 +288,17 @@ def encode(vae: nn.Module, posterior: tuple[torch.Tensor, torch.Tensor], eps: to
 # x0-predicting branches: the loss on x0 is weighted by min(1 / sigma^2, cap). 1 / sigma^2 turns it
 # into the v-prediction loss of the same network (|v - v'|^2 = |x0 - x0'|^2 / sigma^2), the weighting
 # Li and He 2025 keep for x-prediction; clamped at low noise, where it would grow without bound and
-# spend the network on fine corrections (min-SNR, Hang et al. 2023). At pure noise it is 1.
+# spend the network on fine corrections (min-SNR, Hang et al. 2023). At pure noise it is 1. Divided
+# by the codec's scaling_factor squared, so that the loss measures x0 in model space whatever the
+# input scaling (base.geometry_scale) and keeps its balance with the albedo term.
 SAMPLE_LOSS_CAP = 5.0
 
 
 def sample_loss_weight(models: Models, t: torch.Tensor) -> torch.Tensor:
-    """(B,) float32 min(1 / sigma_t^2, SAMPLE_LOSS_CAP) for the training timesteps t."""
+    """(B,) float32 min(1 / sigma_t^2, SAMPLE_LOSS_CAP) / scaling_factor^2 for the training timesteps t."""
     abar = torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64, device=t.device)[t]
-    return (1.0 / (1.0 - abar).clamp_min(1e-12)).clamp_max(SAMPLE_LOSS_CAP).float()
+    scale = float(models.module("geometry_vae").config.scaling_factor)
+    return ((1.0 / (1.0 - abar).clamp_min(1e-12)).clamp_max(SAMPLE_LOSS_CAP) / scale**2).float()
 
 
 def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, prediction: str | None = None):
@@ -393,7 +396,7 @@ def set_latent_scale(vae: nn.Module, stats: torch.Tensor) -> tuple[float, float]
 
 
 def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cross_attention: bool = False,
-                 seed: int = 0, geometry_encoding: str = "vae") -> Path:
+                 seed: int = 0, geometry_encoding: str = "vae", geometry_scale: float = 1.0) -> Path:
     """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
     init-model (rank 0 builds it, the others wait at `barrier`)."""
     from gimdiff_cli.bundle_index import INDEX
@@ -408,7 +411,7 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
         from gimdiff_cli.models.init_model import init_model
 
         init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed,
-                   geometry_encoding=geometry_encoding)
+                   geometry_encoding=geometry_encoding, geometry_scale=geometry_scale)
     barrier()
     return out
 
