@@ -40,20 +40,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def to_gims(codec, latents, azimuth: str) -> list:
-    """Geometry latents (B, C, h, w) -> GIMs (grey albedo), decoded as generation decodes."""
+    """Geometry latents (B, C, h, w), scaled as diffusion sees them -> GIMs (grey albedo), decoded
+    as generation decodes (the codec's scaling_factor divided out)."""
     import torch
 
     from gimdiff_cli.generate import to_gim
 
     with torch.no_grad():
-        images = codec.decode(latents).sample.permute(0, 2, 3, 1).numpy()
+        images = codec.decode(latents / float(codec.config.scaling_factor)).sample.permute(0, 2, 3, 1).numpy()
     grey = np.full(images.shape[1:3] + (3,), 128, np.uint8)
     return [to_gim(grey, image, azimuth, meta={}) for image in images]
 
 
 def encode(bundle, paths, captions, resolution: int, azimuth: str):
-    """GIM files -> (geometry latents, scaled albedo latents, text context), as training makes them
-    (posterior means)."""
+    """GIM files -> (geometry latents, albedo latents, text context), as training makes them
+    (posterior means, both scaled as diffusion sees them)."""
     import torch
 
     from gimdiff_cli.train.data import unrotated_arrays
@@ -64,7 +65,7 @@ def encode(bundle, paths, captions, resolution: int, azimuth: str):
     vae = bundle.albedo_vae
     shift = vae.config.get("shift_factor", None) or 0.0
     with torch.no_grad():
-        zg = bundle.geometry_vae.encode(geometry).latent_dist.mean
+        zg = bundle.geometry_vae.encode(geometry).latent_dist.mean * float(bundle.geometry_vae.config.scaling_factor)
         za = (vae.encode(albedo).latent_dist.mean - shift) * float(vae.config.scaling_factor)
         ctx = bundle.text.encode(list(captions)).float()
     return zg, za, ctx
@@ -107,6 +108,40 @@ def errors(truth: list, back: list) -> tuple[float, float]:
     return float(np.nanmean(err)), float(np.mean(iou))
 
 
+def layout_trajectory(bundle_path: Path, steps: int, per_category: int = 4) -> list[dict]:
+    """When sampling decides the layout: for the reported prompts (the first `per_category` of
+    each category, seed 0, the bundle's settings), the mask of the geometry x0 that the pair
+    predicts at each step (the conditional half of the guided batch) against the sample's final
+    mask, by IoU. -> one row per step: {"step", "t", "iou"} (mean over prompts)."""
+    import torch
+
+    from gimdiff_cli.generate import GenerateRequest, generate
+    from gimdiff_cli.runtime import open_backend
+    from gimdiff_cli.synth.categories import CATEGORIES
+
+    backend = open_backend(bundle_path, backend="torch")
+    codec = backend.bundle.geometry_vae
+    scale, p = float(codec.config.scaling_factor), int(codec.config.patch_size)
+    calls, real = [], backend.pair
+
+    def recording(x, t, context):
+        out = real(x, t, context)
+        g = out[out.shape[0] // 2:, backend.albedo_channels:] / scale  # the conditional half
+        calls.append((int(t), torch.nn.functional.pixel_shuffle(g, p)[:, -1] > 0))
+        return out
+
+    backend.pair = recording
+    ious = []
+    for c in CATEGORIES:
+        for prompt in sq.prompts_for(c)[:per_category]:
+            calls.clear()
+            gim = generate(backend, GenerateRequest(prompt=prompt, seed=0, steps=steps)).gims[0]
+            final = torch.from_numpy(np.ascontiguousarray(gim.mask))
+            ious.append([(t, sm.mask_iou(m[0].numpy(), final.numpy())) for t, m in calls])
+    return [{"step": k + 1, "t": ious[0][k][0], "iou": float(np.mean([run[k][1] for run in ious]))}
+            for k in range(len(ious[0]))]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=REPO / "gimdiff_cli" / "assets" / "default_model" / "torch",
@@ -118,6 +153,8 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=48)
     ap.add_argument("--work", type=Path, default=Path("/tmp/sqwork"), help="shape_quality.py's cache folder")
     ap.add_argument("--smooth", type=int, help="extraction smoothing of the one-step GIMs (default: the bundle's)")
+    ap.add_argument("--trajectory", type=int, default=0, metavar="STEPS",
+                    help="also: the layout's IoU to the final mask at each of STEPS sampling steps (0 skips)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -182,6 +219,11 @@ def main() -> None:
         print(f"\n### one step from the floor set (mean over {len(categories)} categories; extraction smooth={smooth})\n")
         print(table(["t", "1-NNA", "COV", "MMD (CD x 1e3)", "long-face share", "face angle (deg)", "mask components"],
                     rows))
+    if args.trajectory:
+        doc["trajectory"] = layout_trajectory(args.model, args.trajectory)
+        print(f"\n### when the layout is decided ({args.trajectory} steps, 4 reported prompts a category, seed 0)\n")
+        print(table(["step", "t", "x0 mask IoU to the final mask"],
+                    [[r["step"], r["t"], f"{r['iou']:.3f}"] for r in doc["trajectory"]]))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")

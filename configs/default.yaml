@@ -16,6 +16,9 @@ base:
   # Geometry as lossless 4x4 pixel patches (80 channels a latent pixel), the geometry branch predicting
   # x0: at 64 px a CPU-trained geometry VAE moved positions by a whole pixel spacing (issue 14).
   geometry_encoding: patch
+  # The patches x 0.25 before diffusion (input scaling): at 1 their layout was legible at t = 900 and
+  # sampling fixed it within 3-4 of 20 steps; at 0.25 it forms over about 10 (session 8).
+  geometry_scale: 0.25
 
 stages:
   # The base's own VAE (it starts random: a base made from scratch). The geometry needs none (patches).

@@ -189,6 +189,10 @@ def test_a_scaled_patch_encoding_trains_on_scaled_x0_and_decodes_back(tmp_path):
                            geometry_scale=scale)
     models = stages.open_models(bundle, torch.device("cpu"))
     assert models.geometry_vae.config.scaling_factor == scale
+    # a config's geometry_scale cannot silently disagree with a bundle it starts from
+    assert stages.start_bundle(bundle, tmp_path / "run", True, lambda: None, geometry_scale=scale) == bundle
+    with pytest.raises(InputError, match="scaling_factor 0.25"):
+        stages.start_bundle(bundle, tmp_path / "run", True, lambda: None, geometry_scale=0.5)
     t = torch.tensor([999, 500, 0])
     gim = grid_gim(16, 16, chart_cols=2, gap=2)
     geometry = model_space_input(gim)

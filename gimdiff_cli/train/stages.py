@@ -403,6 +403,15 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
 
     base = Path(base)
     if (base / INDEX).is_file():
+        if geometry_scale != 1.0:  # a bundle's codec holds its scale; a config must not silently disagree
+            from gimdiff_cli.bundle_index import read_index
+            from gimdiff_cli.jsonfile import read_json_object
+
+            folder = base / read_index(base)["components"]["geometry_vae"]
+            have = read_json_object(folder / "config.json").get("scaling_factor")
+            if have != geometry_scale:
+                raise InputError(f"{base}: base.geometry_scale {geometry_scale} is for SD folders; this bundle's geometry "
+                                 f"codec has scaling_factor {have} (leave geometry_scale out, or start from an SD folder)")
         return base
     if not (base / "model_index.json").is_file():
         raise InputError(f"{base}: base.path is neither a gimdiff bundle ({INDEX}) nor an SD folder (model_index.json)")
