@@ -1,7 +1,7 @@
 """How well a model's geometry branch denoises real GIMs, one network call at a time.
 
     python benchmarks/denoise_quality.py [--model TORCH_BUNDLE] [--timesteps 20,39,150,300,500,700,900]
-        [--one-step 39,150,400] [--objects 48] [--work DIR] [--smooth N] [--json OUT.json]
+        [--one-step 39,150,400] [--objects 48] [--work DIR] [--smooth N] [--trajectory STEPS] [--json OUT.json]
 
 Sampling ends on the x0 the pair predicts at its last step (t = 39 of 25 trailing steps, 49 of
 20), so the x0 of a single call bounds the surface detail any sample can have. Two tables:
@@ -19,6 +19,8 @@ Sampling ends on the x0 the pair predicts at its last step (t = 39 of 25 trailin
   and the mesh statistics, exactly as shape_quality.py scores samples. It separates what local
   error costs (one step from t = 39 still knows the layout) from what the sampler's trajectory
   adds (compare shape_quality.py's samples).
+- **when the layout is decided** (`--trajectory STEPS`): sampling the reported prompts, the mask
+  of the geometry x0 predicted at each step against the sample's final mask (IoU).
 """
 
 from __future__ import annotations
