@@ -137,6 +137,18 @@ def test_an_x0_stream_that_knows_the_answer_ends_on_it(sampler):
         with_geometry_prediction(pair, schedule, 2, "flow")
 
 
+def pair_inputs(models, t):
+    """A 16 x 16 two-chart GIM, three captions, timesteps t -> (gim, `stages.prepare` pair inputs,
+    the codec's unscaled latent of the batch)."""
+    from gimdiff_cli.train import stages
+
+    gim = grid_gim(16, 16, chart_cols=2, gap=2)
+    batch = {"geometry": model_space_input(gim).repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
+             "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
+    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
+    return gim, inputs, models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
+
+
 def test_pair_training_on_patches_targets_x0_with_clamped_weights(patch_bundle):
     from gimdiff_cli.train import stages
 
@@ -146,12 +158,7 @@ def test_pair_training_on_patches_targets_x0_with_clamped_weights(patch_bundle):
     w = stages.sample_loss_weight(models, t)
     assert w[0] == pytest.approx(1.0) and w[2] == pytest.approx(stages.SAMPLE_LOSS_CAP)
     assert 1.0 < w[1] <= stages.SAMPLE_LOSS_CAP
-    gim = grid_gim(16, 16, chart_cols=2, gap=2)
-    geometry = model_space_input(gim)
-    batch = {"geometry": geometry.repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
-             "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
-    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
-    z = models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
+    _, inputs, z = pair_inputs(models, t)
     assert torch.equal(inputs["target_g"], z)  # x0 itself (scale 1, shift 0)
     assert torch.equal(inputs["weight_g"], w)
     loss, parts = stages.objective("pair", models)(**inputs)
@@ -194,12 +201,8 @@ def test_a_scaled_patch_encoding_trains_on_scaled_x0_and_decodes_back(tmp_path):
     with pytest.raises(InputError, match="scaling_factor 0.25"):
         stages.start_bundle(bundle, tmp_path / "run", True, lambda: None, geometry_scale=0.5)
     t = torch.tensor([999, 500, 0])
-    gim = grid_gim(16, 16, chart_cols=2, gap=2)
+    gim, inputs, z = pair_inputs(models, t)
     geometry = model_space_input(gim)
-    batch = {"geometry": geometry.repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
-             "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
-    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
-    z = models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
     assert torch.equal(inputs["target_g"], z * scale)
     assert float(inputs["target_g"].abs().max()) == pytest.approx(scale)  # the +-1 mask, scaled
     unscaled = (1.0 / (1.0 - torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64)[t])).clamp_max(
