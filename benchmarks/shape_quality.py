@@ -3,6 +3,7 @@
     python benchmarks/shape_quality.py [--model BUNDLE] [--per-category 12] [--categories chair,table]
         [--points 2048] [--work DIR] [--json OUT.json] [--grid OUT.png] [--no-roundtrip]
         [--steps N] [--guidance G] [--geometry-guidance G] [--chart-gap 2] [--validation] [--extract key=value ...]
+        [--slots TEMPLATES.json]
 
 Three sets of objects per category, n of each (--per-category):
 - **references**: fresh `gimdiff synth` objects, seed REF_SEED. Synth draws object k of category c
@@ -32,6 +33,11 @@ long-face share against the input's, and the albedo VAE's error in /255 inside t
 `--validation` samples eval_default.py's validation prompts against references and a floor of
 their own (synth seeds VALIDATION_SEEDS), for choosing sampling and extraction settings; the
 reported run then uses neither.
+
+`--slots` is for a model trained on slot layouts (convert/slots.py; `default_data --layout slots`
+writes the templates to runs/default/gims_slots/slots.json): references and floor are then
+converted at 4x the resolution and laid out with the training set's templates, so that the floor,
+the mask components and the round trip are those of the representation the model learned.
 
 References and floor are cached under --work (or a temporary folder) and reused.
 """
@@ -110,6 +116,20 @@ def synth_set(work: Path, seed: int, categories: list[str], n: int, resolution: 
                 raise RuntimeError(f"{synth / name}.glb did not convert: {row.get('reason')}")
             out[c].append((synth / f"{name}.glb", gims / f"{name}.npz"))
     return out
+
+
+def slotted_set(work: Path, seed: int, categories: list[str], n: int, resolution: int,
+                templates: Path) -> dict[str, list[tuple[Path, Path]]]:
+    """`synth_set` converted at SLOT_SOURCE_FACTOR x `resolution`, then laid out with the slot
+    templates in `templates` (laid out afresh each run: the templates may have changed)."""
+    from gimdiff_cli.convert.slots import load_templates, slot_folder
+    from gimdiff_cli.train.default_data import SLOT_SOURCE_FACTOR, category_of
+
+    high = resolution * SLOT_SOURCE_FACTOR
+    sets = synth_set(work, seed, categories, n, high)
+    out = work / f"synth_seed{seed}_slots{resolution}"
+    slot_folder(work / f"synth_seed{seed}_gims{high}", out, category_of, resolution, templates=load_templates(templates))
+    return {c: [(glb, out / npz.name) for glb, npz in items] for c, items in sets.items()}
 
 
 def soup(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -344,6 +364,8 @@ def main() -> None:
     ap.add_argument("--chart-gap", type=int, default=2,
                     help="empty pixels between charts when converting references and floor: the model's "
                          "training data's (2, convert's default; the default model since issue 14: 4)")
+    ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
+                    help="the model was trained on slot layouts: lay references and floor out with these templates")
     ap.add_argument("--extract", action="append", default=[], metavar="KEY=VALUE",
                     help="extract_mesh keyword (JSON value), repeatable; default " + json.dumps(DEFAULT_EXTRACT))
     args = ap.parse_args()
@@ -375,12 +397,17 @@ def main() -> None:
 
     t = time.perf_counter()
     ref_seed, floor_seed = VALIDATION_SEEDS if args.validation else (REF_SEED, FLOOR_SEED)
-    ref_sets = synth_set(work, ref_seed, categories, n, resolution, args.chart_gap)
+    def objects(seed: int) -> dict[str, list[tuple[Path, Path]]]:
+        if args.slots:
+            return slotted_set(work, seed, categories, n, resolution, args.slots)
+        return synth_set(work, seed, categories, n, resolution, args.chart_gap)
+
+    ref_sets = objects(ref_seed)
     refs = references(ref_sets, args.points)
     timing["references (synth, convert, sample)"] = time.perf_counter() - t
     log(f"references ready ({timing['references (synth, convert, sample)']:.1f} s)")
     t = time.perf_counter()
-    flo = floor(synth_set(work, floor_seed, categories, n, resolution, args.chart_gap), settings, args.points)
+    flo = floor(objects(floor_seed), settings, args.points)
     timing["floor (synth, convert, extract)"] = time.perf_counter() - t
     log(f"floor ready ({timing['floor (synth, convert, extract)']:.1f} s)")
     samp = samples(backend, categories, n, gen, settings, args.points, timing, args.validation)
@@ -417,7 +444,8 @@ def main() -> None:
 
     print(f"machine: {machine()}\nmodel: {model}; {n} samples and references a category, {args.points} points; "
           f"generation {json.dumps({k: v for k, v in gen.items() if v is not None} or 'bundle defaults')}; "
-          f"extract_mesh {json.dumps(settings)}\n")
+          f"extract_mesh {json.dumps(settings)}"
+          f"{f'; slot layouts {args.slots}' if args.slots else ''}\n")
     for c in categories:
         print(f"### {c}\n\n{table(HEADER, rows_for(results[c]))}\n")
     print(f"### overall (mean over {len(categories)} categories)\n\n{table(HEADER, rows_for(overall))}\n")
@@ -436,7 +464,7 @@ def main() -> None:
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
                "per_category": n, "points": args.points, "generation": gen, "extract": settings,
-               "chart_gap": args.chart_gap, "prompts": "validation" if args.validation else "reported",
+               "chart_gap": args.chart_gap, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
                "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
                "categories": results, "overall": overall, "roundtrip": rt, "seconds": timing, "objects": per_object}
         args.json.parent.mkdir(parents=True, exist_ok=True)
