@@ -133,14 +133,16 @@ def test_slots_keep_the_gap():
     assert apart >= 4
 
 
-def test_empty_slots_stay_empty_and_too_many_charts_is_an_error():
+def test_empty_slots_stay_empty_and_extra_charts_are_dropped_smallest_first():
     leg_only = gim_of([((2, 70, 45, 4), *LEG, 0, (10, 10, 200))])
     tpl = fit_template([chart_info(table())], 64, gap=4)
     s = apply_template(leg_only, tpl)
-    assert len(np.unique(s.chart[s.mask])) == 1
+    assert len(np.unique(s.chart[s.mask])) == 1 and "dropped" not in s.meta["layout"]
     one = fit_template([chart_info(leg_only)], 64, gap=4)
-    with pytest.raises(InputError, match="2 charts, but the slot template has 1 slots"):
-        apply_template(table(), one)
+    s = apply_template(table(), one)  # two charts, one slot: the top (2,500 px) stays, the leg (180 px) goes
+    assert s.meta["layout"]["dropped"] == 1
+    assert s.meta["layout"]["dropped_share"] == pytest.approx(180 / 2680, abs=1e-6)
+    assert (s.albedo[s.mask] == (200, 10, 10)).all()
     with pytest.raises(InputError, match="at least one object"):
         fit_template([], 64)
 

@@ -214,26 +214,31 @@ def fit_template(infos: list[ChartInfo], resolution: int, gap: int = 4, min_acro
 
 def apply_template(gim: GeometryImage, template: SlotTemplate, subsamples: int = SUBSAMPLES) -> GeometryImage:
     """`gim` with each chart turned and stretched onto its slot (module docstring): a GIM at the
-    template's resolution whose chart ids are slot indices. Raises InputError when `gim` has more
-    charts than the template has slots."""
+    template's resolution whose chart ids are slot indices. A GIM with more charts than the
+    template has slots keeps its largest ones (by pixel count) and records the rest in
+    meta.layout (`dropped`, `dropped_share` of its pixels)."""
     info = chart_info(gim)
     r = template.resolution
     xyz = np.zeros((r, r, 3), np.float32)
     albedo = np.zeros((r, r, 3), np.uint8)
     chart = np.full((r, r), -1, np.int32)
-    if len(info.ids) > template.num_slots:
-        raise InputError(f"{len(info.ids)} charts, but the slot template has {template.num_slots} slots")
-    if len(info.ids):
-        slots = assign(info.desc, template.desc)
-        turns = best_turns(info.axes, template.axes[slots])
-        for c, s, k in zip(info.ids, slots, turns):
+    layout = {"kind": "slots", "slots": template.num_slots}
+    keep = np.arange(len(info.ids))
+    if len(info.ids) > template.num_slots:  # more charts than any object the template was fitted on
+        ids, pixels = np.unique(gim.chart[gim.mask], return_counts=True)
+        keep = np.sort(np.argsort(-pixels, kind="stable")[:template.num_slots])
+        layout.update(dropped=int(len(ids) - len(keep)), dropped_share=round(1 - pixels[keep].sum() / pixels.sum(), 6))
+    if len(keep):
+        slots = assign(info.desc[keep], template.desc)
+        turns = best_turns(info.axes[keep], template.axes[slots])
+        for c, s, k in zip(info.ids[keep], slots, turns):
             x0, y0, x1, y1 = template.rects[s]
             p, a, inside = _stretch(gim, int(c), int(k), y1 - y0, x1 - x0, subsamples)
             xyz[y0:y1, x0:x1][inside] = p[inside]
             albedo[y0:y1, x0:x1][inside] = a[inside]
             chart[y0:y1, x0:x1][inside] = s
     mask = chart >= 0
-    meta = {**gim.meta, "resolution": [r, r], "layout": {"kind": "slots", "slots": template.num_slots}}
+    meta = {**gim.meta, "resolution": [r, r], "layout": layout}
     return GeometryImage(xyz=xyz, mask=mask, albedo=albedo, chart=chart, meta=meta)
 
 
@@ -325,8 +330,10 @@ def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callab
             fitted[g] = fit_template([chart_info(x) for x in gims], resolution, gap=gap, min_across=min_across)
         for r, gim in zip(members, gims):
             rel = Path(r["source"]).with_suffix(".npz")
-            save_gim(apply_template(gim, fitted[g]), out / rel)
-            lines.append(json.dumps({**r, "output": str(out / rel), "layout": "slots", "group": g}))
+            slotted = apply_template(gim, fitted[g])
+            save_gim(slotted, out / rel)
+            dropped = {k: slotted.meta["layout"][k] for k in ("dropped", "dropped_share") if k in slotted.meta["layout"]}
+            lines.append(json.dumps({**r, "output": str(out / rel), "layout": "slots", "group": g, **dropped}))
             done += 1
             if progress:
                 progress(done, len(rows))
