@@ -223,3 +223,21 @@ def test_default_data_writes_a_slotted_training_folder(tmp_path):
     assert load_gim(tmp_path / "gims256" / items[0].path.name).resolution == (256, 256)
     with pytest.raises(ValueError, match="layout 'grid'"):
         make_default_data(tmp_path, per_category=1, workers=1, layout="grid")
+
+
+def test_core_slots_take_the_usual_charts_extra_slots_only_the_extras():
+    """Tables of two charts (top, leg) and one with a shelf too. A table whose top is small and low
+    is nearer the shelf's slot than the top's: without the core penalty it takes the shelf's slot
+    (a layout of its own), with it the top's, as every two-chart table does."""
+    shelf = ((60, 2, 20, 20), (-0.2, 0.0, -0.2), (0.02, 0, 0), (0, 0, 0.02), 0, (10, 200, 10))
+    top = ((2, 2, 50, 50), *TOP, 0, (200, 10, 10))
+    leg = ((2, 70, 45, 4), *LEG, 0, (10, 10, 200))
+    groups = [table(), table(), table(), gim_of([top, leg, shelf])]
+    low_top = ((2, 2, 26, 26), (-0.25, 0.1, -0.25), (0.02, 0, 0), (0, 0, 0.02), 0, (200, 10, 10))
+    odd = gim_of([low_top, leg])
+    for penalty, same in ((0.0, False), (1.0, True)):
+        tpl = fit_template([chart_info(g) for g in groups], 64, gap=4, core_penalty=penalty)
+        assert tpl.num_slots == 3 and (np.sort(tpl.penalty) == [0.0, 0.0, penalty]).all()
+        usual, s = apply_template(table(), tpl), apply_template(odd, tpl)
+        red = (200, 10, 10)
+        assert np.array_equal(usual.mask & (usual.albedo == red).all(-1), s.mask & (s.albedo == red).all(-1)) == same

@@ -14,7 +14,10 @@ Matching. A chart is described by its 3D centroid and the extent of its 3D bound
 units, 6 numbers); an object's charts go to distinct slots by the assignment of least total
 squared distance (Hungarian). `fit_template` starts from the object with the most charts and
 alternates assignment and slot means (k-means with one chart per slot per object), so K is the
-largest chart count of the group.
+largest chart count of the group. The median chart count's worth of most used slots are the
+core; any other slot costs `core_penalty` more, so that objects with the usual number of charts
+all fill the core slots and only extra charts go elsewhere (without it, a mushroom whose cap is
+flatter than most took the slots fitted to other mushrooms' spots).
 
 Orientation. Each slot carries the mean 3D directions of its charts' image axes (the average
 step in xyz per pixel along +x and +y); a chart is turned by the quarter turn (never a mirror:
@@ -59,6 +62,9 @@ FIT_ITERATIONS = 6
 # synth objects a category, docs/default-model.md).
 SIZE_QUANTILE = 0.9
 MIN_ACROSS = 4.0
+# Added to the squared descriptor distance (unit-box units^2: a few tenths between parts) of a
+# non-core slot; 0 gives the first version of this module (session 9's first slot run).
+CORE_PENALTY = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,13 +89,19 @@ class SlotTemplate:
 
     desc: (K, 6) float64 the slots' mean chart descriptors (ChartInfo.desc); axes: (K, 2, 3)
     float64 the directions a chart's +x and +y should run along once placed; rects: (K, 4) int64
-    (x0, y0, x1, y1) half-open pixel rectangles.
+    (x0, y0, x1, y1) half-open pixel rectangles; penalty: (K,) float64 added to the cost of
+    putting a chart in the slot (0 for the core slots, `core_penalty` for the others).
     """
 
     resolution: int
     desc: np.ndarray
     axes: np.ndarray
     rects: np.ndarray
+    penalty: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.penalty.shape != (len(self.rects),):
+            raise ValueError(f"penalty has shape {self.penalty.shape}, want ({len(self.rects)},)")
 
     @property
     def num_slots(self) -> int:
@@ -97,13 +109,16 @@ class SlotTemplate:
 
     def to_json(self) -> dict:
         return {"resolution": self.resolution, "desc": self.desc.round(6).tolist(),
-                "axes": self.axes.round(6).tolist(), "rects": self.rects.tolist()}
+                "axes": self.axes.round(6).tolist(), "rects": self.rects.tolist(),
+                "penalty": self.penalty.round(6).tolist()}
 
     @classmethod
     def from_json(cls, d: dict, source: str = "slot template") -> SlotTemplate:
         try:
+            rects = np.asarray(d["rects"], np.int64).reshape(-1, 4)
             t = cls(int(d["resolution"]), np.asarray(d["desc"], np.float64).reshape(-1, 6),
-                    np.asarray(d["axes"], np.float64).reshape(-1, 2, 3), np.asarray(d["rects"], np.int64).reshape(-1, 4))
+                    np.asarray(d["axes"], np.float64).reshape(-1, 2, 3), rects,
+                    np.asarray(d.get("penalty", np.zeros(len(rects))), np.float64).reshape(-1))
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"{source}: not a slot template ({e})") from None
         if not (len(t.desc) == len(t.axes) == len(t.rects) >= 1):
@@ -161,9 +176,12 @@ def best_turns(axes: np.ndarray, slot_axes: np.ndarray) -> np.ndarray:
     return score.argmax(0)
 
 
-def assign(desc: np.ndarray, slot_desc: np.ndarray) -> np.ndarray:
-    """(n, 6) chart and (K, 6) slot descriptors, n <= K -> (n,) distinct slots, least squared cost."""
+def assign(desc: np.ndarray, slot_desc: np.ndarray, penalty: np.ndarray | None = None) -> np.ndarray:
+    """(n, 6) chart and (K, 6) slot descriptors, n <= K, optional (K,) slot penalties -> (n,)
+    distinct slots of least total cost (squared distance + penalty)."""
     cost = ((desc[:, None, :] - slot_desc[None, :, :]) ** 2).sum(-1)
+    if penalty is not None:
+        cost = cost + penalty[None, :]
     rows, cols = linear_sum_assignment(cost)
     out = np.empty(len(desc), np.int64)
     out[rows] = cols
@@ -171,7 +189,8 @@ def assign(desc: np.ndarray, slot_desc: np.ndarray) -> np.ndarray:
 
 
 def fit_template(infos: list[ChartInfo], resolution: int, gap: int = 4, min_across: float = MIN_ACROSS,
-                 size_quantile: float = SIZE_QUANTILE, iterations: int = FIT_ITERATIONS) -> SlotTemplate:
+                 size_quantile: float = SIZE_QUANTILE, core_penalty: float = CORE_PENALTY,
+                 iterations: int = FIT_ITERATIONS) -> SlotTemplate:
     """One layout for every object of `infos` (module docstring). Raises InputError for an empty group."""
     infos = [i for i in infos if len(i.ids)]
     if not infos:
@@ -179,10 +198,12 @@ def fit_template(infos: list[ChartInfo], resolution: int, gap: int = 4, min_acro
     seed = max(range(len(infos)), key=lambda k: len(infos[k].ids))
     slot_desc, slot_axes = infos[seed].desc.copy(), infos[seed].axes.copy()
     k = len(slot_desc)
+    core = int(np.median([len(i.ids) for i in infos]))
+    penalty = np.zeros(k)
     for _ in range(iterations):
         members: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in range(k)]
         for info in infos:
-            slots = assign(info.desc, slot_desc)
+            slots = assign(info.desc, slot_desc, penalty)
             turns = best_turns(info.axes, slot_axes[slots])
             axes = turned_axes(info.axes)[turns, np.arange(len(slots))]
             size = np.where((turns % 2 == 1)[:, None], info.size[:, ::-1], info.size)
@@ -194,6 +215,11 @@ def fit_template(infos: list[ChartInfo], resolution: int, gap: int = 4, min_acro
                 mean_axes = np.mean([a for _, a, _ in m], axis=0)
                 norm = np.linalg.norm(mean_axes, axis=-1, keepdims=True)
                 slot_axes[s] = np.where(norm > 1e-12, mean_axes / np.maximum(norm, 1e-12), slot_axes[s])
+        # The `core` most used slots are free, the rest cost core_penalty: an object with the usual
+        # number of charts then fills the same slots as every other, and only extra charts (a
+        # mushroom's spots, a fourth crown) go elsewhere.
+        penalty = np.full(k, float(core_penalty))
+        penalty[np.argsort(-np.array([len(m) for m in members]), kind="stable")[:core]] = 0.0
     used = [s for s in range(k) if members[s]]
     sizes = np.maximum(np.array([np.quantile([z for _, _, z in members[s]], size_quantile, axis=0) for s in used]),
                        1e-6)
@@ -209,7 +235,7 @@ def fit_template(infos: list[ChartInfo], resolution: int, gap: int = 4, min_acro
     axes = slot_axes[used]
     # A slot the packer turned holds its charts turned once more (np.rot90 k = 1).
     axes = np.where(packing.turned[:, None, None], turned_axes(axes)[1], axes)
-    return SlotTemplate(int(resolution), slot_desc[used], axes, packing.boxes.astype(np.int64))
+    return SlotTemplate(int(resolution), slot_desc[used], axes, packing.boxes.astype(np.int64), penalty[used])
 
 
 def apply_template(gim: GeometryImage, template: SlotTemplate, subsamples: int = SUBSAMPLES) -> GeometryImage:
@@ -229,7 +255,7 @@ def apply_template(gim: GeometryImage, template: SlotTemplate, subsamples: int =
         keep = np.sort(np.argsort(-pixels, kind="stable")[:template.num_slots])
         layout.update(dropped=int(len(ids) - len(keep)), dropped_share=round(1 - pixels[keep].sum() / pixels.sum(), 6))
     if len(keep):
-        slots = assign(info.desc[keep], template.desc)
+        slots = assign(info.desc[keep], template.desc, template.penalty)
         turns = best_turns(info.axes[keep], template.axes[slots])
         for c, s, k in zip(info.ids[keep], slots, turns):
             x0, y0, x1, y1 = template.rects[s]
@@ -303,7 +329,7 @@ def load_templates(path: str | os.PathLike) -> dict[str, SlotTemplate]:
 
 
 def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callable[[str], str], resolution: int,
-                gap: int = 4, min_across: float = MIN_ACROSS, templates: dict[str, SlotTemplate] | None = None,
+                gap: int = 4, min_across: float = MIN_ACROSS, core_penalty: float = CORE_PENALTY, templates: dict[str, SlotTemplate] | None = None,
                 progress: Callable[[int, int], None] | None = None) -> dict[str, SlotTemplate]:
     """A `convert` batch folder (manifest.jsonl, GIMs at a higher resolution) -> `out`: every
     converted GIM in its group's slot layout at `resolution`, the manifest rows copied (captions
@@ -327,7 +353,8 @@ def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callab
         if g not in fitted:
             if templates is not None:
                 raise InputError(f"{src}: group {g!r} has no slot template (templates for {', '.join(sorted(fitted))})")
-            fitted[g] = fit_template([chart_info(x) for x in gims], resolution, gap=gap, min_across=min_across)
+            fitted[g] = fit_template([chart_info(x) for x in gims], resolution, gap=gap, min_across=min_across,
+                                     core_penalty=core_penalty)
         for r, gim in zip(members, gims):
             rel = Path(r["source"]).with_suffix(".npz")
             slotted = apply_template(gim, fitted[g])
