@@ -397,6 +397,7 @@ def main() -> None:
 
     t = time.perf_counter()
     ref_seed, floor_seed = VALIDATION_SEEDS if args.validation else (REF_SEED, FLOOR_SEED)
+
     def objects(seed: int) -> dict[str, list[tuple[Path, Path]]]:
         if args.slots:
             return slotted_set(work, seed, categories, n, resolution, args.slots)

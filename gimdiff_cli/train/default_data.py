@@ -27,11 +27,12 @@ RESOLUTION = 64  # GIM size: 16 x 16 latents at VAE factor 4, a few thousand tri
 # Charts a whole latent cell (the factor, 4 px) apart, not convert's 2 px: the diffusion model fused
 # neighbouring charts that lay half a cell apart (issue 14).
 CHART_GAP = 4
+# Slot layouts are resampled from conversions at this multiple of RESOLUTION, so that large charts
+# are averaged down from their pixels rather than picked from them (convert/slots.py).
+SLOT_SOURCE_FACTOR = 4
 # The base: three UNet levels (16, 8, 4 latent pixels), cross-attention in the first two and the
 # middle, 32 channels a head; a 3-level VAE (factor 4). About 3.4 M parameters a UNet, so the
 # pair, both VAEs and the encoder ship in under 60 MB (float16 weights).
-# Slot layouts are resampled from conversions at this multiple of RESOLUTION (downsampling only).
-SLOT_SOURCE_FACTOR = 4
 BASE = dict(unet_channels=(32, 64, 128), layers_per_block=1, vae_channels=(16, 32, 64), sample_size=16, head_width=32)
 
 
