@@ -37,10 +37,10 @@ BASE = dict(unet_channels=(32, 64, 128), layers_per_block=1, vae_channels=(16, 3
 
 
 def make_default_data(out: str | Path, per_category: int = 150, workers: int = 2, seed: int = 0,
-                      progress=None, layout: str = "atlas") -> dict[str, Path]:
+                      progress=None, layout: str = "atlas", core_penalty: float | None = None) -> dict[str, Path]:
     """synth -> convert -> tiny SD folder under `out` (module docstring). A rerun reuses the
-    converted GIMs (the batch resumes). layout "slots" also writes OUT/gims_slots. Raises
-    RuntimeError when an object fails to convert."""
+    converted GIMs (the batch resumes). layout "slots" also writes OUT/gims_slots (core_penalty:
+    slots.fit_template's, None for its default). Raises RuntimeError when an object fails to convert."""
     from gimdiff_cli.synth.writer import plan, write_dataset
     from gimdiff_cli.train.tiny_base import write_tiny_sd
 
@@ -53,7 +53,7 @@ def make_default_data(out: str | Path, per_category: int = 150, workers: int = 2
     sd = write_tiny_sd(out / "tiny_sd", seed=seed, text_encoder=ASSETS / "text_encoder", **BASE)
     paths = {"synth": out / "synth", "gims": out / "gims", "tiny_sd": sd}
     if layout == "slots":
-        paths["gims_slots"] = make_slot_data(out / "synth", out, captions, workers, progress)
+        paths["gims_slots"] = make_slot_data(out / "synth", out, captions, workers, progress, core_penalty)
     return paths
 
 
@@ -72,14 +72,16 @@ def category_of(source: str) -> str:
     return Path(source).stem.rsplit("_", 1)[0]
 
 
-def make_slot_data(synth: Path, out: Path, captions: Path, workers: int = 2, progress=None) -> Path:
+def make_slot_data(synth: Path, out: Path, captions: Path, workers: int = 2, progress=None,
+                   core_penalty: float | None = None) -> Path:
     """The synth objects converted at SLOT_SOURCE_FACTOR x RESOLUTION (OUT/gims256), then laid
     out in one slot template per category at RESOLUTION, CHART_GAP apart (OUT/gims_slots)."""
     from gimdiff_cli.convert.slots import slot_folder
 
     high = out / f"gims{RESOLUTION * SLOT_SOURCE_FACTOR}"
     convert_all(synth, high, RESOLUTION * SLOT_SOURCE_FACTOR, captions, workers, progress)
-    slot_folder(high, out / "gims_slots", category_of, RESOLUTION, gap=CHART_GAP)
+    extra = {} if core_penalty is None else {"core_penalty": core_penalty}
+    slot_folder(high, out / "gims_slots", category_of, RESOLUTION, gap=CHART_GAP, **extra)
     return out / "gims_slots"
 
 
@@ -91,13 +93,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--layout", choices=("atlas", "slots"), default="atlas",
                     help="slots: also write OUT/gims_slots, one slot layout per category (convert/slots.py)")
+    ap.add_argument("--slot-core-penalty", type=float, default=None,
+                    help="slots.fit_template's core_penalty (default its own; 0: session 9's first slot run)")
     args = ap.parse_args(argv)
 
     def progress(done: int, total: int, row: dict) -> None:
         if done % 100 == 0 or done == total:
             print(f"converted {done}/{total}", file=sys.stderr, flush=True)
 
-    for path in make_default_data(args.out, args.per_category, args.workers, args.seed, progress, args.layout).values():
+    paths = make_default_data(args.out, args.per_category, args.workers, args.seed, progress, args.layout,
+                              args.slot_core_penalty)
+    for path in paths.values():
         print(path)
 
 
