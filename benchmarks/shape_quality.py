@@ -34,10 +34,12 @@ long-face share against the input's, and the albedo VAE's error in /255 inside t
 their own (synth seeds VALIDATION_SEEDS), for choosing sampling and extraction settings; the
 reported run then uses neither.
 
-`--slots` is for a model trained on slot layouts (convert/slots.py; `default_data --layout slots`
-writes the templates to runs/default/gims_slots/slots.json): references and floor are then
-converted at 4x the resolution and laid out with the training set's templates, so that the floor,
-the mask components and the round trip are those of the representation the model learned.
+A model trained on slot layouts (convert/slots.py; `default_data --layout slots` writes the
+templates to runs/default/gims_slots/slots.json) gets references and floor converted at 4x the
+resolution and laid out with the training set's templates, so that the floor, the mask components
+and the round trip are those of the representation the model learned. The templates are the ones
+its model card names (a bundle made by `python -m gimdiff_cli.models.default` carries them), or
+`--slots TEMPLATES.json`.
 
 References and floor are cached under --work (or a temporary folder) and reused.
 """
@@ -58,12 +60,14 @@ from _common import machine, table  # noqa: E402  (sets one thread per library b
 import numpy as np  # noqa: E402
 
 from gimdiff_cli import shape_metrics as sm  # noqa: E402
+from gimdiff_cli.api import MeshOptions  # noqa: E402
 
 REF_SEED = 1      # synth seed of the references (training used seed 0 only)
 FLOOR_SEED = 2    # synth seed of the floor set: disjoint from both
 VALIDATION_SEEDS = (3, 4)  # --validation: references and floor of their own, so that settings chosen there never see the reported ones
 SAMPLE_SEED = 0   # generation seed (each prompt's batch)
-DEFAULT_EXTRACT = {"stitch": True, "crease_angle": 60.0}  # as `gimdiff generate` extracts by default
+# As `gimdiff generate` extracts by default (api.MeshOptions); smooth comes from the model's defaults.
+DEFAULT_EXTRACT = {k: v for k, v in MeshOptions().extract_kwargs().items() if k != "smooth"}
 GRID_SAMPLES = 5
 
 
@@ -365,7 +369,8 @@ def main() -> None:
                     help="empty pixels between charts when converting references and floor: the model's "
                          "training data's (2, convert's default; the default model since issue 14: 4)")
     ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
-                    help="the model was trained on slot layouts: lay references and floor out with these templates")
+                    help="lay references and floor out with these slot templates (default: those the "
+                         "model card names, if the model was trained on slot layouts)")
     ap.add_argument("--extract", action="append", default=[], metavar="KEY=VALUE",
                     help="extract_mesh keyword (JSON value), repeatable; default " + json.dumps(DEFAULT_EXTRACT))
     args = ap.parse_args()
@@ -385,6 +390,10 @@ def main() -> None:
     backend = open_backend(model)
     defaults = backend.settings.get("defaults", {})
     resolution = int(defaults.get("resolution", 64))
+    if args.slots is None:
+        from gimdiff_cli.model_card import read_card, slot_templates
+
+        args.slots = slot_templates(read_card(model))
     settings.setdefault("smooth", int(defaults.get("smooth", 0)))  # as `gimdiff generate` extracts
     n, timing = args.per_category, {"generate": 0.0, "extract and statistics": 0.0}
     tmp = None

@@ -47,12 +47,18 @@ def layout_statistics(folder: Path) -> dict[str, tuple[float, float, float]]:
 
 def picture(folders: list[Path], synth: Path, categories: list[str], size: int = 128) -> np.ndarray:
     """Rows of categories: per object, source mesh | each folder's clay | the last folder textured."""
+    from gimdiff_cli.bundle_index import INDEX
     from gimdiff_cli.convert.load import load_mesh
     from gimdiff_cli.gim import load_gim
+    from gimdiff_cli.jsonfile import read_json_object
     from gimdiff_cli.mesh import extract_mesh
+    from gimdiff_cli.models.default import default_model
     from gimdiff_cli.render import render, soup_from_mesh_parts, soup_from_source
+    from shape_quality import DEFAULT_EXTRACT  # noqa: E402 (a sibling script: benchmarks/ is on sys.path)
 
-    settings = {"stitch": True, "crease_angle": 60.0, "smooth": 2}  # the default model's extraction
+    # As shape_quality extracts the default model's samples: generate's mesh options, its smoothing.
+    smooth = read_json_object(default_model() / INDEX).get("defaults", {}).get("smooth", 0)
+    settings = {**DEFAULT_EXTRACT, "smooth": int(smooth)}
     rows = []
     for c in categories:
         panels = []

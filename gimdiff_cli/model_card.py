@@ -5,6 +5,8 @@ warns when a prompt is far from all of it. numpy only (onnxruntime through text/
     BUNDLE/model_card.json   name, description, resolution, defaults, training data, categories and
                              their colours, where it is documented, `prompt_check` (below)
     BUNDLE/model_card.npy    (K, D) float16, unit rows: the prompt check's prototypes
+    BUNDLE/slots.json        the training set's slot templates (convert/slots.py), when it was laid
+                             out in slots; the card's `layout` names them
 
 The index names the card (`"model_card": "model_card.json"`); a bundle without that key has none.
 
@@ -46,6 +48,8 @@ from gimdiff_cli.errors import InputError
 from gimdiff_cli.jsonfile import read_json_object
 
 CARD, EMBEDDINGS = "model_card.json", "model_card.npy"
+SLOT_TEMPLATES = "slots.json"  # as convert/slots.py names them in a data folder
+LAYOUTS = ("packed", "slots")  # the card's layout.kind: `gimdiff convert`'s atlas, or convert/slots.py
 FORMAT, FORMAT_VERSION = "gimdiff-model-card", 1
 INDEX_KEY = "model_card"
 # Spherical k-means centres per category: 8 x 12 categories x 384 x 2 bytes = 74 KB a bundle, and on
@@ -136,6 +140,11 @@ def _validate(data: dict, path: Path) -> None:
     version = data.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise InputError(f"{path}: model card version {version!r} is newer than this gimdiff reads ({FORMAT_VERSION})")
+    layout = data.get("layout")
+    if layout is not None and not (isinstance(layout, dict) and layout.get("kind") in LAYOUTS and
+                                   (layout["kind"] != "slots" or isinstance(layout.get("templates"), str))):
+        raise InputError(f"{path}: layout is {json.dumps(layout)[:80]}, want {{\"kind\": \"packed\"}} or "
+                         f"{{\"kind\": \"slots\", \"templates\": FILE}}")
     for c in data.get("categories", []):
         if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not isinstance(c.get("plural"), str):
             raise InputError(f"{path}: a category is {json.dumps(c)[:80]}, want an object with name and plural")
@@ -176,9 +185,12 @@ def encoder_identity(text_dir: Path) -> dict:
     return {"kind": KIND, "source": config.source, "quantization": config.quantization, "width": config.width}
 
 
-def write_card(bundle: str | os.PathLike, data: dict, prototypes: np.ndarray | None) -> Path:
+def write_card(bundle: str | os.PathLike, data: dict, prototypes: np.ndarray | None,
+               slot_templates: bytes | None = None) -> Path:
     """Write the card (and its prototypes, when it has a check) into `bundle` and name it in the
-    index, all atomically (the index last). Returns the card's path."""
+    index, all atomically (the index last). `slot_templates`: the training set's slots.json
+    (convert/slots.py), stored beside the card, whose layout then says slots; without them the
+    card's layout is left as `data` has it. Returns the card's path."""
     from exporters.atomic import atomic_write_files
     from gimdiff_cli.bundle_index import INDEX
 
@@ -192,6 +204,9 @@ def write_card(bundle: str | os.PathLike, data: dict, prototypes: np.ndarray | N
         np.save(buffer, np.asarray(prototypes, np.float16), allow_pickle=False)
         files[bundle / EMBEDDINGS] = buffer.getvalue()
         data = {**data, "prompt_check": {**data["prompt_check"], "embeddings": EMBEDDINGS}}
+    if slot_templates is not None:
+        files[bundle / SLOT_TEMPLATES] = slot_templates
+        data = {**data, "layout": {"kind": "slots", "templates": SLOT_TEMPLATES}}
     files[bundle / CARD] = (json.dumps(data, indent=2) + "\n").encode()
     files[bundle / INDEX] = json.dumps({**index, INDEX_KEY: CARD}, indent=2, sort_keys=True).encode()
     atomic_write_files(files)
@@ -209,7 +224,23 @@ def copy_card(src: str | os.PathLike, dst: str | os.PathLike) -> str | None:
     spec = card.data.get("prompt_check")
     if spec is not None:
         shutil.copyfile(card.path.parent / spec["embeddings"], Path(dst) / spec["embeddings"])
+    templates = slot_templates(card)
+    if templates is not None:
+        shutil.copyfile(templates, Path(dst) / card.data["layout"]["templates"])
     return CARD
+
+
+def slot_templates(card: ModelCard | None) -> Path | None:
+    """The slot templates (convert/slots.py) the card's model was trained in, so that references
+    can be laid out alike (benchmarks/shape_quality.py); None for a packed-atlas model or no card.
+    Missing templates raise InputError naming the card."""
+    layout = (card.data.get("layout") or {}) if card is not None else {}
+    if layout.get("kind") != "slots":
+        return None
+    path = card.path.parent / layout["templates"]
+    if not path.is_file():
+        raise InputError(f"{card.path}: its layout names {path.name}, which is missing")
+    return path
 
 
 # -- the prompt check --------------------------------------------------------------------------
@@ -400,6 +431,11 @@ def card_lines(card: dict) -> list[str]:
         lines.append("colours: " + ", ".join(f"{n} {tuple(rgb)}" for n, rgb in card["colours"].items()))
     if card.get("examples"):
         lines.append("examples: " + "; ".join(card["examples"]))
+    layout = card.get("layout") or {}
+    if layout.get("kind") == "slots":
+        lines.append(f"layout: slots, one atlas layout a category ({layout['templates']})")
+    elif layout.get("kind") == "packed":
+        lines.append("layout: packed atlas")
     lines.append(_check_line(card))
     lines.append(f"documentation: {card.get('documentation', '')}")
     return lines

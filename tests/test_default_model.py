@@ -87,6 +87,24 @@ def test_ship_writes_the_model_card_into_both_forms(shipped):
     assert cards[0].data["defaults"] == json.loads((out / "onnx" / "gimdiff_bundle.json").read_text())["defaults"]
     line = prompt_warning(cards[1], sentence_embedder(out / "text_encoder"), "a fire-breathing dragon")
     assert line is not None and '(it knows e.g. "' in line
+    assert cards[0].data["layout"] == {"kind": "packed"}  # the sample data has no slot templates
+
+
+def test_a_model_trained_on_slot_layouts_carries_its_templates(shipped, tmp_path):
+    """The card of a model whose data folder has slots.json names a copy in each form."""
+    import shutil
+
+    from gimdiff_cli.model_card import read_card, slot_templates
+    from gimdiff_cli.models.default import main
+
+    data, out = tmp_path / "gims", tmp_path / "ship"
+    shutil.copytree(shipped["root"] / "sample" / "gims", data)
+    shutil.copytree(shipped["ship"], out, symlinks=True)
+    (data / "slots.json").write_text('{"box": []}')
+    main([str(shipped["trained"]), "--out", str(out), "--card-only", "--data", str(data)])
+    for form in ("torch", "onnx"):
+        card = read_card(out / form)
+        assert card.data["layout"]["kind"] == "slots" and slot_templates(card).read_text() == '{"box": []}'
 
 
 def test_torch_and_onnx_forms_generate_the_same_object(shipped, tmp_path):

@@ -15,8 +15,8 @@ from click.testing import CliRunner
 from gimdiff_cli.bundle_index import bundle_settings
 from gimdiff_cli.cli import main
 from gimdiff_cli.errors import InputError
-from gimdiff_cli.model_card import (CARD, EMBEDDINGS, prompt_warning, read_card, sentence_embedder,
-                                    sentences_from_context, write_card)
+from gimdiff_cli.model_card import (CARD, EMBEDDINGS, SLOT_TEMPLATES, prompt_warning, read_card, sentence_embedder,
+                                    sentences_from_context, slot_templates, write_card)
 from gimdiff_cli.models.default import ASSETS
 
 CATEGORIES = ["chair", "table", "mushroom", "mug", "lamp", "tree", "snowman", "rocket", "car", "house", "barrel",
@@ -212,11 +212,33 @@ def test_an_onnx_export_carries_the_card_and_its_check(tmp_path, default):
 
     card, _ = default
     bundle, _ = init_model(write_tiny_sd(tmp_path / "sd", "sd21"), tmp_path / "torch", geometry_encoding="patch")
-    write_card(bundle, json.loads(card.path.read_text()), card.check.prototypes)
+    write_card(bundle, json.loads(card.path.read_text()), card.check.prototypes, slot_templates=b'{"chair": []}')
     export_onnx(bundle, tmp_path / "onnx")
     copied = read_card(tmp_path / "onnx")
     assert copied is not None and copied.data == read_card(bundle).data
     assert (tmp_path / "onnx" / EMBEDDINGS).read_bytes() == (bundle / EMBEDDINGS).read_bytes()
+    assert slot_templates(copied).read_bytes() == b'{"chair": []}'  # the layout goes with the model
+
+
+def test_a_card_names_the_slot_templates_its_model_was_trained_in(tmp_path, default):
+    """shape_quality lays its references out as the training set was: it finds the templates here."""
+    card, _ = default
+    bundle = bundle_copy(tmp_path)
+    data = {k: v for k, v in json.loads(card.path.read_text()).items() if k != "layout"}
+    write_card(bundle, data, None)
+    assert slot_templates(read_card(bundle)) is None and "layout:" not in info(bundle).stdout  # no layout: packed
+    write_card(bundle, {**data, "layout": {"kind": "packed"}}, None)
+    assert slot_templates(read_card(bundle)) is None and "layout: packed atlas" in info(bundle).stdout
+    write_card(bundle, data, None, slot_templates=b'{"mug": []}')
+    slotted = read_card(bundle)
+    assert slotted.data["layout"] == {"kind": "slots", "templates": SLOT_TEMPLATES}
+    assert slot_templates(slotted) == bundle / SLOT_TEMPLATES and "layout: slots, one atlas layout" in info(bundle).stdout
+    (bundle / SLOT_TEMPLATES).unlink()
+    with pytest.raises(InputError, match="its layout names slots.json, which is missing"):
+        slot_templates(read_card(bundle))
+    write_card(bundle, {**data, "layout": {"kind": "slots"}}, None)  # slots without a file
+    result = info(bundle)
+    assert result.exit_code == 1 and "model_card.json: layout is" in result.stderr
 
 
 def test_info_json_on_a_gim_is_unchanged(tmp_path):

@@ -104,6 +104,15 @@ def read_manifest(outdir: Path) -> dict[str, dict]:
     return last_rows(outdir / MANIFEST, "source")
 
 
+def row_gim(outdir: Path, source: str, row: dict) -> Path:
+    """The GIM a manifest row names: the folder layout first (the folder may have moved since it
+    was written), then the row's recorded `output`. The path may not exist; callers check."""
+    path = Path(outdir) / Path(source).with_suffix(".npz")
+    if not path.is_file() and row.get("output") and Path(row["output"]).is_file():
+        return Path(row["output"])
+    return path
+
+
 def convert_one(task: tuple[str, str, str, int, float, bool, int]) -> dict:
     """Convert one input in a worker process -> its manifest row (never raises)."""
     src, rel, out, resolution, min_manual_uv, report, gap = task

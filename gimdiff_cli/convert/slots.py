@@ -336,7 +336,7 @@ def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callab
     kept, `output` rewritten) and the templates in OUT/slots.json. group_of: a manifest row's
     `source` -> its group (a category). Templates are fitted on each group's GIMs unless given
     (a held-out set laid out as the training set was). Returns the templates."""
-    from gimdiff_cli.convert.batch import MANIFEST, read_manifest
+    from gimdiff_cli.convert.batch import MANIFEST, read_manifest, row_gim
 
     src, out = Path(src), Path(out)
     rows = [r for _, r in sorted(read_manifest(src).items()) if r.get("status") == "ok"]
@@ -349,7 +349,7 @@ def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callab
     out.mkdir(parents=True, exist_ok=True)
     lines, done = [], 0
     for g, members in sorted(groups.items()):
-        gims = [load_gim(_output(src, r)) for r in members]
+        gims = [load_gim(row_gim(src, r["source"], r)) for r in members]
         if g not in fitted:
             if templates is not None:
                 raise InputError(f"{src}: group {g!r} has no slot template (templates for {', '.join(sorted(fitted))})")
@@ -370,8 +370,3 @@ def slot_folder(src: str | os.PathLike, out: str | os.PathLike, group_of: Callab
     os.replace(tmp, out / MANIFEST)
     return fitted
 
-
-def _output(src: Path, row: dict) -> Path:
-    """A manifest row's GIM: the folder layout first (the folder may have moved), then its `output`."""
-    path = src / Path(row["source"]).with_suffix(".npz")
-    return path if path.is_file() or not row.get("output") else Path(row["output"])

@@ -108,7 +108,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
         index["onnx"]["weights_dtype"] = "float16"
         (tmp / "onnx" / "gimdiff_bundle.json").write_text(json.dumps(index, indent=2, sort_keys=True))
         progress(f"checks: {', '.join(f'{c.graph} {c.max_abs_error:.1e}' for c in export.checks)}")
-        write_cards(tmp, objects, progress)
+        write_cards(tmp, objects, progress, data or run_data(trained))
         replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -154,26 +154,34 @@ def synth_looks(path: Path) -> dict[str, tuple[str, str]]:
     return looks
 
 
-def write_cards(folder: str | os.PathLike, objects: list, progress=print) -> list[Path]:
+def write_cards(folder: str | os.PathLike, objects: list, progress=print,
+                data: str | os.PathLike | None = None) -> list[Path]:
     """The model card of FOLDER's two forms (same card, from the torch index and the shared
-    encoder; the prompt check calibrated on `objects`) -> the written model_card.json paths."""
+    encoder; the prompt check calibrated on `objects`) -> the written model_card.json paths.
+    `data`: the convert folder trained on; its slots.json, when it has one, goes with the cards
+    (layout slots), else the cards say layout packed."""
     from gimdiff_cli.bundle_index import INDEX
+    from gimdiff_cli.convert.slots import TEMPLATES
     from gimdiff_cli.model_card import calibrate_check, card_document, encoder_identity, sentence_embedder, write_card
     from gimdiff_cli.synth.categories import CATEGORIES
     from gimdiff_cli.synth.palette import COLOURS
 
     folder = Path(folder)
     text = folder / "text_encoder"
-    data = card_document(objects, read_json_object(folder / "torch" / INDEX), NAME, DESCRIPTION, DOCUMENTATION,
+    card = card_document(objects, read_json_object(folder / "torch" / INDEX), NAME, DESCRIPTION, DOCUMENTATION,
                          COLOURS, CATEGORIES)
     check = calibrate_check(objects, sentence_embedder(text), encoder_identity(text))
     prototypes = None
     if check is not None:
-        prototypes, data["prompt_check"] = check
-        cal = data["prompt_check"]["calibration"]
-        progress(f"model card: {len(objects)} objects, prompt check threshold {data['prompt_check']['threshold']} "
+        prototypes, card["prompt_check"] = check
+        cal = card["prompt_check"]["calibration"]
+        progress(f"model card: {len(objects)} objects, prompt check threshold {card['prompt_check']['threshold']} "
                  f"({cal['pass_rate']:.1%} of {cal['held_out_captions']} held-out captions pass)")
-    return [write_card(folder / form, data, prototypes) for form in FORMS]
+    templates = Path(data) / TEMPLATES if data is not None else None
+    slots = templates.read_bytes() if templates is not None and templates.is_file() else None
+    if slots is None:
+        card["layout"] = {"kind": "packed"}
+    return [write_card(folder / form, card, prototypes, slots) for form in FORMS]
 
 
 def folder_size(path: Path) -> int:
@@ -195,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.card_only:
         objects = training_objects(args.data or run_data(args.trained), args.synth_captions)
-        for path in write_cards(args.out, objects):
+        for path in write_cards(args.out, objects, data=args.data or run_data(args.trained)):
             print(path)
         return
     defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),

@@ -41,7 +41,7 @@ class Item:
 
 def read_items(folder: str | Path) -> list[Item]:
     """The objects a `gimdiff convert DIR -o OUTDIR` folder holds (the last `ok` row per source)."""
-    from gimdiff_cli.convert.batch import MANIFEST, read_manifest
+    from gimdiff_cli.convert.batch import MANIFEST, read_manifest, row_gim
 
     folder = Path(folder)
     if not (folder / MANIFEST).is_file():
@@ -50,10 +50,7 @@ def read_items(folder: str | Path) -> list[Item]:
     for source, row in sorted(read_manifest(folder).items()):
         if row.get("status") != "ok":
             continue
-        # The folder layout first (the folder may have moved since), then the path the row names.
-        path = folder / Path(source).with_suffix(".npz")
-        if not path.is_file() and row.get("output") and Path(row["output"]).is_file():
-            path = Path(row["output"])
+        path = row_gim(folder, source, row)
         if not path.is_file():
             raise InputError(f"{folder / MANIFEST}: {source} is 'ok' but {path} is missing")
         caps = row.get("captions") or []
