@@ -13,9 +13,9 @@ never makes, and three paraphrases with words the caption templates do not use) 
   minimised over 8 turns about Y (45 degrees apart). Right when the nearest reference has the
   prompt's category.
 - **colour**: every chart pixel of the albedo atlas named by `synth.palette.classify` (the
-  synth's own hue/value bins), weighted by the 3D area it stands for (`pixel_areas`); the name
-  covering most of the surface must be the prompt's colour (synonyms mapped by
-  `synth.palette.SYNONYMS`). Until session 10 pixels were counted unweighted, which is the same
+  synth's own hue/value bins), weighted by the 3D area it stands for
+  (`shape_metrics.pixel_areas`); the name covering most of the surface must be the prompt's
+  colour (synonyms mapped by `synth.palette.SYNONYMS`). Until session 10 pixels were counted unweighted, which is the same
   for `convert`'s equal-area atlases but not for slot layouts, whose charts are stretched onto
   their slots (thin hoops widened, a barrel's body shrunk); that count is kept as
   `colour_pixels`.
@@ -161,35 +161,13 @@ def nearest_category(points: np.ndarray, refs) -> tuple[str, float]:
 
 def dominant_colour(gim, by_area: bool = True) -> str:
     """The palette name covering most of the GIM's surface (by_area) or most of its mask pixels."""
+    from gimdiff_cli.shape_metrics import pixel_areas
     from gimdiff_cli.synth.palette import COLOUR_NAMES, classify
 
     names = classify(gim.albedo[gim.mask])
     weights = pixel_areas(gim.xyz, gim.mask, gim.chart)[gim.mask] if by_area else None
     return COLOUR_NAMES[int(np.bincount(names, weights=weights, minlength=len(COLOUR_NAMES)).argmax())]
 
-
-def pixel_areas(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> np.ndarray:
-    """(H, W, 3) object-space positions, (H, W) mask and chart ids -> (H, W) float64: the 3D area a
-    pixel stands for, |dP/du x dP/dv| with central differences within its chart (one-sided at a
-    chart's border, 0 for a pixel with no same-chart neighbour along an axis and off the mask)."""
-    p = xyz.astype(np.float64)
-    same = mask & (chart >= 0)
-
-    def derivative(axis: int) -> np.ndarray:
-        n = p.shape[axis]
-        fwd, bwd = np.zeros_like(p), np.zeros_like(p)
-        has_f, has_b = np.zeros(mask.shape, bool), np.zeros(mask.shape, bool)
-        head, tail = [slice(None)] * 2, [slice(None)] * 2
-        head[axis], tail[axis] = slice(0, n - 1), slice(1, n)
-        head, tail = tuple(head), tuple(tail)
-        link = same[head] & same[tail] & (chart[head] == chart[tail])  # pixel i and i + 1 on one chart
-        step = p[tail] - p[head]
-        fwd[head], has_f[head] = np.where(link[..., None], step, 0), link
-        bwd[tail], has_b[tail] = np.where(link[..., None], step, 0), link
-        count = has_f.astype(np.float64) + has_b
-        return (fwd + bwd) / np.maximum(count, 1)[..., None]
-
-    return np.where(same, np.linalg.norm(np.cross(derivative(0), derivative(1)), axis=-1), 0.0)
 
 
 def colour_of_word(word: str) -> str:

@@ -14,6 +14,7 @@ centred on its bounding-box centre and scaled so that its longest bounding-box s
 | `speck_share`, `long_face_share`, `mean_face_angle` | a normalised face soup | float             |
 | `mask_components`        | (H, W) bool                              | int                                     |
 | `neighbour_spacing`      | xyz (H, W, 3), mask, chart               | float                                   |
+| `pixel_areas`            | xyz (H, W, 3), mask, chart               | (H, W) 3D area each pixel stands for    |
 
 The generative metrics follow PointFlow (Yang et al. 2019) and LION (Zeng et al. 2022): with
 samples S and references R, MMD = mean over r of min over s of CD(s, r); COV = share of
@@ -244,6 +245,31 @@ def neighbour_spacing(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> f
 
     d, _ = neighbour_distances(np.asarray(xyz, np.float64), np.where(np.asarray(mask, bool), chart, -1))
     return float(np.median(d)) if len(d) else float("nan")
+
+
+def pixel_areas(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> np.ndarray:
+    """(H, W, 3) object-space positions, (H, W) mask and chart ids -> (H, W) float64: the 3D area a
+    pixel stands for, |dP/du x dP/dv| with central differences within its chart (one-sided at a
+    chart's border, 0 for a pixel with no same-chart neighbour along an axis and off the mask)."""
+    p = np.asarray(xyz, np.float64)
+    chart = np.asarray(chart)
+    same = np.asarray(mask, bool) & (chart >= 0)
+
+    def derivative(axis: int) -> np.ndarray:
+        n = p.shape[axis]
+        fwd, bwd = np.zeros_like(p), np.zeros_like(p)
+        has_f, has_b = np.zeros(mask.shape, bool), np.zeros(mask.shape, bool)
+        head, tail = [slice(None)] * 2, [slice(None)] * 2
+        head[axis], tail[axis] = slice(0, n - 1), slice(1, n)
+        head, tail = tuple(head), tuple(tail)
+        link = same[head] & same[tail] & (chart[head] == chart[tail])  # pixel i and i + 1 on one chart
+        step = p[tail] - p[head]
+        fwd[head], has_f[head] = np.where(link[..., None], step, 0), link
+        bwd[tail], has_b[tail] = np.where(link[..., None], step, 0), link
+        count = has_f.astype(np.float64) + has_b
+        return (fwd + bwd) / np.maximum(count, 1)[..., None]
+
+    return np.where(same, np.linalg.norm(np.cross(derivative(0), derivative(1)), axis=-1), 0.0)
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:

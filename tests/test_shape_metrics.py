@@ -158,3 +158,24 @@ def test_mask_components_and_iou_and_spacing():
     i, j = np.mgrid[0:6, 0:6]
     xyz = np.stack([i * 0.5, j * 0.5, np.zeros_like(i)], -1).astype(float)
     assert sm.neighbour_spacing(xyz, np.ones((6, 6), bool), np.zeros((6, 6), int)) == pytest.approx(0.5)
+
+
+def test_pixel_areas_are_the_surface_each_pixel_stands_for():
+    """eval_default names an object's colour by surface area: a stretched chart's pixels weigh
+    more, differences never cross into another chart, and a plane's pixels sum to its area."""
+    h, w = 10, 12
+    u, v = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    xyz = np.stack([u * 0.1, v * 0.3, np.zeros_like(u, float)], -1).astype(np.float32)  # 0.1 x 0.3 cells
+    chart = np.where(v < 6, 0, 1)
+    xyz[chart == 1, 2] = 5.0  # chart 1 lies far away: a jump the derivative must not see
+    mask = np.ones((h, w), bool)
+    mask[0, 0] = False
+    area = sm.pixel_areas(xyz, mask, chart)
+    assert area[0, 0] == 0.0
+    assert np.allclose(area[mask], 0.03)  # one-sided at borders, central inside: exact on a plane
+    xyz[..., 1] = np.where(chart == 1, v * 0.6, v * 0.3)  # chart 1 stretched twice as far along v
+    area = sm.pixel_areas(xyz, mask, chart)
+    assert np.allclose(area[chart == 1], 0.06) and np.allclose(area[mask & (chart == 0)], 0.03)
+    lone = np.zeros((h, w), bool)
+    lone[4, 4] = True
+    assert sm.pixel_areas(xyz, lone, chart).sum() == 0.0  # no neighbour on its chart: no area
