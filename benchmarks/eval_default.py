@@ -15,10 +15,11 @@ never makes, and three paraphrases with words the caption templates do not use) 
 - **colour**: every chart pixel of the albedo atlas named by `synth.palette.classify` (the
   synth's own hue/value bins), weighted by the 3D area it stands for
   (`shape_metrics.pixel_areas`); the name covering most of the surface must be the prompt's
-  colour (synonyms mapped by `synth.palette.SYNONYMS`). Until session 10 pixels were counted unweighted, which is the same
-  for `convert`'s equal-area atlases but not for slot layouts, whose charts are stretched onto
-  their slots (thin hoops widened, a barrel's body shrunk); that count is kept as
-  `colour_pixels`.
+  colour (synonyms mapped by `synth.palette.SYNONYMS`). Until session 10 pixels were counted
+  alike, which names a layout's colour wherever charts are not at one scale: slot layouts
+  stretch each chart onto its slot (a barrel's thin hoops widened, its body shrunk), and even
+  convert's packing widens thin charts (on the training data, barrels right by pixel count: 2 of
+  30 in slots, 12 of 30 packed; by area 30 of 30 in both). That count is kept as `colour_pixels`.
 - **valid**: a non-empty mesh whose GLB reloads in trimesh (and passes the Khronos validator with
   zero errors when node and tests/validator are installed).
 - **parts**: parts per sample against the references' chart count, per category; for mugs, the
@@ -167,7 +168,6 @@ def dominant_colour(gim, by_area: bool = True) -> str:
     names = classify(gim.albedo[gim.mask])
     weights = pixel_areas(gim.xyz, gim.mask, gim.chart)[gim.mask] if by_area else None
     return COLOUR_NAMES[int(np.bincount(names, weights=weights, minlength=len(COLOUR_NAMES)).argmax())]
-
 
 
 def colour_of_word(word: str) -> str:

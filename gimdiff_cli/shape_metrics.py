@@ -258,7 +258,7 @@ def pixel_areas(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray) -> np.ndar
     def derivative(axis: int) -> np.ndarray:
         n = p.shape[axis]
         fwd, bwd = np.zeros_like(p), np.zeros_like(p)
-        has_f, has_b = np.zeros(mask.shape, bool), np.zeros(mask.shape, bool)
+        has_f, has_b = np.zeros(same.shape, bool), np.zeros(same.shape, bool)
         head, tail = [slice(None)] * 2, [slice(None)] * 2
         head[axis], tail[axis] = slice(0, n - 1), slice(1, n)
         head, tail = tuple(head), tuple(tail)
