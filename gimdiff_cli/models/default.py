@@ -80,7 +80,8 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     from gimdiff_cli.models.bundle import load_bundle, save_bundle
     from gimdiff_cli.text.encoders import SentenceText
 
-    objects = training_objects(data or run_data(trained), records)
+    data = data or run_data(trained)
+    objects = training_objects(data, records)
     src = load_bundle(trained)
     if not isinstance(src.text, SentenceText):
         raise InputError(f"{trained}: the default model needs the sentence encoder (a CLIP bundle would ship "
@@ -108,7 +109,7 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
         index["onnx"]["weights_dtype"] = "float16"
         (tmp / "onnx" / "gimdiff_bundle.json").write_text(json.dumps(index, indent=2, sort_keys=True))
         progress(f"checks: {', '.join(f'{c.graph} {c.max_abs_error:.1e}' for c in export.checks)}")
-        write_cards(tmp, objects, progress, data or run_data(trained))
+        write_cards(tmp, objects, progress, data)
         replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -202,8 +203,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--card-only", action="store_true", help="rewrite only the model cards of --out")
     args = ap.parse_args(argv)
     if args.card_only:
-        objects = training_objects(args.data or run_data(args.trained), args.synth_captions)
-        for path in write_cards(args.out, objects, data=args.data or run_data(args.trained)):
+        data = args.data or run_data(args.trained)
+        for path in write_cards(args.out, training_objects(data, args.synth_captions), data=data):
             print(path)
         return
     defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),
