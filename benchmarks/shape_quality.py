@@ -21,7 +21,9 @@ Three sets of objects per category, n of each (--per-category):
 
 Point clouds: `--points` area-uniform samples (seeded), bbox centre at 0, longest side 1; Chamfer
 with squared distances (PointFlow). 1-NNA (50 % ideal), COV (higher is better) and MMD (Chamfer x
-1e3, lower is better) per category (gimdiff_cli/shape_metrics.py). Mesh statistics on the
+1e3, lower is better) per category (gimdiff_cli/shape_metrics.py), and the spread: the mean
+Chamfer between two samples over that between two references (1 ideal; a model that makes one
+shape a category scores near 0, which COV and 1-NNA would confuse with poor fidelity). Mesh statistics on the
 normalised mesh: speck share (area in pieces under 1 % of the object), long-face share (area in
 faces with an edge over 0.1), mean angle between adjacent faces' normals, mask components.
 
@@ -303,16 +305,16 @@ def num(x: float, digits: int = 2) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
 
-HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "speck share", "long-face share", "face angle (deg)", "mask components"]
+HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "spread", "speck share", "long-face share", "face angle (deg)", "mask components"]
 
 
 def rows_for(entry: dict) -> list[list]:
     rows = []
     for name in ("samples", "floor"):
         e = entry[name]
-        rows.append([name, pct(e["1-NNA"]), pct(e["COV"]), num(1e3 * e["MMD"]), pct(e["speck"]), pct(e["long"]),
+        rows.append([name, pct(e["1-NNA"]), pct(e["COV"]), num(1e3 * e["MMD"]), num(e["spread"]), pct(e["speck"]), pct(e["long"]),
                      num(e["angle"], 1), num(e["components"], 1)])
-    rows.append(["references", "", "", "", "", "", "", num(entry["references"]["components"], 1)])
+    rows.append(["references", "", "", "", "", "", "", "", num(entry["references"]["components"], 1)])
     return rows
 
 

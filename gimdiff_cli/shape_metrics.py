@@ -123,11 +123,27 @@ def one_nna(d_ss: np.ndarray, d_rr: np.ndarray, d_sr: np.ndarray) -> float:
     return float(np.mean(label[np.argmin(full, axis=1)] == label))
 
 
+def spread(d_ss: np.ndarray, d_rr: np.ndarray) -> float:
+    """Diversity of the samples relative to the references: mean distance between two different
+    samples over mean distance between two different references (d_ss (n, n), d_rr (m, m), n, m
+    >= 2). 1 is the references' own variety; a model that collapses onto a few shapes scores
+    near 0, one that scatters (noise, broken parts) above 1. COV and 1-NNA mix this with
+    fidelity; the ratio tells the two apart."""
+    def mean_off_diagonal(d: np.ndarray) -> float:
+        n = len(d)
+        if n < 2:
+            raise ValueError("spread needs at least two shapes in each set")
+        return float((d.sum() - np.trace(d)) / (n * (n - 1)))
+
+    return mean_off_diagonal(d_ss) / mean_off_diagonal(d_rr)
+
+
 def set_metrics(samples: Sequence[np.ndarray], references: Sequence[np.ndarray]) -> dict[str, float]:
-    """Point clouds of samples and references -> {"1-NNA", "COV", "MMD"} (fractions, Chamfer)."""
-    d_sr = chamfer_matrix(samples, references)
-    return {"1-NNA": one_nna(chamfer_matrix(samples), chamfer_matrix(references), d_sr),
-            "COV": coverage(d_sr), "MMD": mmd(d_sr)}
+    """Point clouds of samples and references -> {"1-NNA", "COV", "MMD", "spread"} (fractions,
+    Chamfer, the ratio of `spread`; spread is NaN with fewer than two of either)."""
+    d_sr, d_ss, d_rr = chamfer_matrix(samples, references), chamfer_matrix(samples), chamfer_matrix(references)
+    ratio = spread(d_ss, d_rr) if min(len(d_ss), len(d_rr)) >= 2 else float("nan")
+    return {"1-NNA": one_nna(d_ss, d_rr, d_sr), "COV": coverage(d_sr), "MMD": mmd(d_sr), "spread": ratio}
 
 
 # -- mesh statistics (on a normalised face soup) ------------------------------------------------

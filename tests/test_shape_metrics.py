@@ -81,6 +81,26 @@ def test_coverage_counts_distinct_nearest_references():
     assert sm.mmd(d_sr) == pytest.approx((0.1 + 5.0 + 0.3) / 3)
 
 
+def test_spread_tells_collapse_from_variety():
+    # Points on a line: references spaced 1 apart; samples of the same layout score 1, samples
+    # squeezed to a tenth of the spacing 0.1 (a model that makes one shape a category).
+    d = lambda a: np.abs(a[:, None] - a[None, :])
+    r = np.arange(5.0)
+    assert sm.spread(d(r + 7.0), d(r)) == pytest.approx(1.0)
+    assert sm.spread(d(0.1 * r), d(r)) == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        sm.spread(d(np.zeros(1)), d(r))
+
+
+def test_set_metrics_spread_of_clouds():
+    r = [cloud(k, centre=(k, 0.0, 0.0)) for k in range(4)]
+    same = sm.set_metrics([c + 0.01 for c in r], r)["spread"]
+    collapsed = sm.set_metrics([cloud(20 + k, centre=(1.5, 0.0, 0.0)) for k in range(4)], r)["spread"]
+    assert same == pytest.approx(1.0, rel=0.05)
+    assert collapsed < 0.1
+    assert np.isnan(sm.set_metrics(r[:1], r)["spread"])
+
+
 def test_sampling_is_area_proportional():
     # Two separate squares, areas 1 and 9: a tenth of the points on the small one.
     v1, f1 = grid(2, 1.0)
