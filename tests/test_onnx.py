@@ -192,7 +192,8 @@ def cli(*args, code=None):
 
 
 # `import torch` (and transformers, diffusers) raise, as on a machine without them; at exit the
-# modules that were asked for are printed.
+# modules that were asked for are printed, and whether scipy was loaded (it is not blocked: the
+# generation path does without it for speed, mesh/labels.py).
 NO_TORCH = """
 import atexit, sys
 BLOCKED = ("torch", "transformers", "diffusers")
@@ -205,7 +206,8 @@ class Block:
         return None
 sys.meta_path.insert(0, Block())
 atexit.register(lambda: print("asked:", sorted(set(asked)), "loaded:",
-                              sorted(m for m in BLOCKED if m in sys.modules), file=sys.stderr))
+                              sorted(m for m in BLOCKED if m in sys.modules), "scipy:", "scipy" in sys.modules,
+                              file=sys.stderr))
 from gimdiff_cli.cli import main
 main(sys.argv[1:], prog_name="gimdiff")
 """
@@ -215,7 +217,7 @@ def test_generate_on_an_onnx_bundle_never_imports_torch(bundles, tmp_path):
     out = cli("generate", "a red mushroom", "--model", bundles["onnx"], "-o", tmp_path / "m.glb", "--steps", "2",
               "--save-gim", tmp_path / "m.npz", code=NO_TORCH)
     assert out.returncode == 0, out.stderr
-    assert "asked: [] loaded: []" in out.stderr
+    assert "asked: [] loaded: [] scipy: False" in out.stderr
     assert "onnxruntime CPUExecutionProvider" in out.stderr
     assert (tmp_path / "m.glb").is_file() and load_gim(tmp_path / "m.npz").resolution == (16, 16)
 

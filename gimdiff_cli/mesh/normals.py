@@ -33,15 +33,12 @@ def degenerate_faces(vertices: np.ndarray, faces: np.ndarray, spacing: float,
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """vertices: (V, 3), faces: (F, 3) -> (V, 3) float32 unit normals, the area-weighted mean of
     the normals of the faces around each vertex."""
-    from scipy import sparse
-
-    n_v, n_f = len(vertices), len(faces)
-    # Face-vertex incidence as a CSR matrix (one row per face, three entries): building it needs no
-    # sort, and its transpose times the face normals sums them onto the vertices in one pass.
-    incidence = sparse.csr_matrix(
-        (np.ones(3 * n_f, np.float32), faces.ravel(), np.arange(0, 3 * n_f + 1, 3)), shape=(n_f, n_v)
-    )
-    acc = np.asarray(incidence.T @ face_normals(vertices, faces), dtype=np.float64)
+    n_v = len(vertices)
+    # Each face's (area-weighted) normal summed onto its three corners: one bincount per axis, no
+    # sort, and no scipy on the generation path (mesh/labels.py says why).
+    corner_normals = np.repeat(face_normals(vertices, faces).astype(np.float64), 3, axis=0)
+    corners = np.asarray(faces).ravel()
+    acc = np.stack([np.bincount(corners, weights=corner_normals[:, k], minlength=n_v) for k in range(3)], axis=1)
     length = np.linalg.norm(acc, axis=1)
     ok = length > 0
     out = np.empty((n_v, 3), np.float32)

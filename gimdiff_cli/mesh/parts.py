@@ -97,7 +97,6 @@ def label_mask_components(mask: np.ndarray) -> np.ndarray:
     4-connectivity matches triangulation: a triangle only ever joins pixels that are 4-connected
     through its own 2x2 block, so two components never share a triangle.
     """
-    from scipy import ndimage
+    from gimdiff_cli.mesh.labels import label_components
 
-    labels, _ = ndimage.label(mask)
-    return (labels - 1).astype(np.int32)
+    return label_components(mask)

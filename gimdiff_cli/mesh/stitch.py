@@ -41,6 +41,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gimdiff_cli.arrays import group_offsets
+from gimdiff_cli.mesh.neighbours import pairs_within
 from gimdiff_cli.mesh.normals import DEGENERATE_HEIGHT, degenerate_faces, face_normals
 from gimdiff_cli.mesh.parts import MeshPart, MeshParts
 
@@ -183,38 +185,30 @@ def _other_side(part_of: np.ndarray, pixel: np.ndarray | None, i: np.ndarray, j:
     return other
 
 
-def _merge_pairs(points: np.ndarray, part_of: np.ndarray, borders: _Borders, radius: float,
-                 k: int = 8) -> np.ndarray:
+def _merge_pairs(points: np.ndarray, part_of: np.ndarray, borders: _Borders, radius: float) -> np.ndarray:
     """(V,) each border vertex's partner: the other-side border vertex within radius that is its
     nearest and of which it is the nearest (mutual), else -1."""
-    from scipy.spatial import cKDTree
-
     ids = borders.vertex
-    k = min(k, len(ids))
-    dist, nb = cKDTree(points[ids]).query(points[ids], k=k, distance_upper_bound=radius)
-    found = np.isfinite(dist)
-    nb = ids[np.where(found, nb, 0)]
-    me = np.repeat(ids, k).reshape(-1, k)
-    ok = found & (nb != me)
+    q, p, _ = pairs_within(points[ids], points[ids], radius)  # sorted by query, then distance
+    me, nb = ids[q], ids[p]
+    ok = nb != me
     ok[ok] = _other_side(part_of, borders.pixel, me[ok], nb[ok])
-    first = np.argmax(ok, axis=1)  # neighbours come sorted by distance
-    row = np.arange(len(ids))
+    me, nb = me[ok], nb[ok]
+    first = np.r_[True, me[1:] != me[:-1]] if len(me) else np.zeros(0, bool)
     nearest = np.full(len(points), -1, np.int64)
-    nearest[ids[ok[row, first]]] = nb[row, first][ok[row, first]]
+    nearest[me[first]] = nb[first]
     mutual = (nearest >= 0) & (nearest[np.maximum(nearest, 0)] == np.arange(len(points)))
     return np.where(mutual, nearest, -1)
 
 
 def _nearest_edges(points: np.ndarray, part_of: np.ndarray, borders: _Borders, query: np.ndarray,
-                   tol: float, step: float, k: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                   tol: float, step: float) -> tuple[np.ndarray, np.ndarray]:
     """For border vertices `query` (Q,) at positions points (V, 3): the nearest border edge on
     their other side within tol -> (edge index (Q,) or -1, parameter t (Q,) of the closest point
     along it, 0 at the edge's first vertex).
 
     Candidates come from samples along every border edge no further than `step` apart, so a point
     within tol of an edge lies within tol + step / 2 of one of its samples."""
-    from scipy.spatial import cKDTree
-
     edge_out = np.full(len(query), -1, np.int64)
     t_out = np.zeros(len(query))
     if not len(query) or not len(borders.edge):
@@ -223,12 +217,10 @@ def _nearest_edges(points: np.ndarray, part_of: np.ndarray, borders: _Borders, q
     length = np.linalg.norm(p1 - p0, axis=1)
     count = np.minimum(np.maximum(np.ceil(length / max(step, 1e-30)), 1), 1 << 12).astype(np.int64)
     owner = np.repeat(np.arange(len(p0)), count)
-    frac = (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + 0.5) / count[owner]
+    frac = (group_offsets(count) + 0.5) / count[owner]
     samples = p0[owner] + frac[:, None] * (p1 - p0)[owner]
-    k = min(k, len(samples))
-    dist, nb = cKDTree(samples).query(points[query], k=k, distance_upper_bound=tol + 0.5 * step * 1.001)
-    r, c = np.nonzero(np.isfinite(dist))
-    e, qv = owner[nb[r, c]], query[r]
+    r, c, _ = pairs_within(points[query], samples, tol + 0.5 * step * 1.001)
+    e, qv = owner[c], query[r]
     d = p1[e] - p0[e]
     dd = np.einsum("ij,ij->i", d, d)
     t = np.clip(np.einsum("ij,ij->i", points[qv] - p0[e], d) / np.where(dd > 0, dd, 1), 0.0, 1.0)
@@ -454,7 +446,7 @@ def _assemble(mesh: MeshParts, seams: _Seams, zipped: _Zipped) -> list[MeshPart]
     ids = ids[np.argsort(vertex_part[ids], kind="stable")]
     count = np.bincount(vertex_part[ids], minlength=len(mesh.parts))
     local = np.full(len(points), -1, np.int64)
-    local[ids] = np.arange(len(ids)) - np.repeat(np.cumsum(count) - count, count)
+    local[ids] = group_offsets(count)
     owner = vertex_part[faces[:, 0]]
     fcount = np.bincount(owner, minlength=len(mesh.parts))
     vertex_ids = np.split(ids, np.cumsum(count)[:-1])
