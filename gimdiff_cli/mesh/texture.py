@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-# Images up to this many pixels (256 x 256) find their nearest inside pixels by jump flooding,
-# larger ones with scipy (nearest_inside).
-JUMP_FLOOD_MAX_PIXELS = 256 * 256
+# Images up to this many pixels (128 x 128) find their nearest inside pixels by jump flooding,
+# larger ones with scipy (nearest_inside): an atlas of 144 charts took 6, 19 and 67 ms at 64, 128
+# and 256 px (session 11's host), against scipy's 2.4 ms at 256 plus its import, about 0.65 s
+# once per process. Up to 128 px a generation is quicker without scipy even in a long batch job.
+JUMP_FLOOD_MAX_PIXELS = 128 * 128
 
 
 def nearest_inside(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -17,7 +19,7 @@ def nearest_inside(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     1: each pass offers every pixel the picks of its eight neighbours `step` away, steps halving
     from half the image down to 1, (H W log max(H, W)) work in whole-array operations. Its pick is
     exact but in rare configurations, where it is an inside pixel a fraction of a pixel further
-    than the nearest (tests/test_texture.py bounds it). At the default model's 64 px it takes 7 ms
+    than the nearest (tests/test_texture.py bounds it). At the default model's 64 px it takes 6 ms
     and spares the generation path scipy's import (mesh/labels.py says why); at 768 px it is about
     30 times slower than scipy's exact transform (0.75 s against 0.025 s), which larger images use.
     """
