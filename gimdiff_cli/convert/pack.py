@@ -52,7 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from gimdiff_cli.convert.pack_shapes import Shapes, pack_profiles, ramp
+from gimdiff_cli.arrays import group_offsets
+from gimdiff_cli.convert.pack_shapes import Shapes, pack_profiles
 from gimdiff_cli.errors import InputError
 
 # Relative precision of the scale search: stop once a fitting scale is within this of a failing one.
@@ -246,7 +247,7 @@ def pack_charts(
     xy, turned, wh, runs = layout
     if runs is None:  # boxes: each its own footprint
         k = np.repeat(np.arange(num), wh[:, 0])
-        runs = np.stack([k, xy[k, 0] + ramp(wh[:, 0]), xy[k, 1], xy[k, 1] + wh[k, 1]], axis=1)
+        runs = np.stack([k, xy[k, 0] + group_offsets(wh[:, 0]), xy[k, 1], xy[k, 1] + wh[k, 1]], axis=1)
     return Packing(
         scale=float(s),
         offsets=(xy + margin).astype(np.float64),

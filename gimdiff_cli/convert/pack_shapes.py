@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gimdiff_cli.arrays import group_offsets
+
 
 # Window scans of more (profile column, position) pairs than this are done coarse to fine.
 _SCAN_BUDGET = 1 << 18
@@ -84,10 +86,6 @@ class Shapes:
         return Shapes(corners=tuple(corners), chart=chart, areas=areas, seeds=tuple(seeds))
 
 
-def ramp(counts: np.ndarray) -> np.ndarray:
-    """0, 1, ..., n - 1 for every n in counts, concatenated: (sum(counts),) int64."""
-    return np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-
 
 def _profiles(
     shapes: Shapes, o: int, length: np.ndarray, s: float, margin: int, gap: int, empty: int
@@ -115,7 +113,7 @@ def _profiles(
     col0 = np.ceil(x0 - tol)
     count = np.maximum(np.floor(x2 + tol) - col0 + 1, 0).astype(np.int64)
     tri = np.repeat(np.arange(len(x0)), count)  # one (triangle, column) pair per entry
-    col = np.take(col0, tri) + ramp(count)
+    col = np.take(col0, tri) + group_offsets(count)
     x0, x1, x2, y0, y1 = (np.take(a, tri) for a in (x0, x1, x2, y0, y1))
     s02, s01, s12 = (np.take(a, tri) for a in corners[5:])
     # The triangle's rows over the strip |x - col| <= tol: its extremes lie where the strip's

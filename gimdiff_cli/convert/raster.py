@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gimdiff_cli.arrays import group_offsets
+
 _COORD_BITS = 29  # snapped |coordinate| <= 2^29 keeps doubled edge functions below 2^63
 # Chunk sizes bound the temporaries to ~100-200 MB whatever the triangles (one may cover the image).
 _MAX_ROWS = 1 << 19  # (triangle, row) pairs expanded at once
@@ -50,12 +52,6 @@ class Raster:
     face: np.ndarray  # (H, W) int32, -1 where no triangle holds the centre
     bary: np.ndarray  # (H, W, 3) float32, sums to 1 where face >= 0, else 0
     coverage: np.ndarray  # (H, W) uint8; > 1 means the map is not injective there
-
-
-def _ramp(sizes: np.ndarray) -> np.ndarray:
-    """0, 1, ..., s - 1 for every s in sizes, concatenated: (sum(sizes),) int64."""
-    starts = np.cumsum(sizes) - sizes
-    return np.arange(int(sizes.sum()), dtype=np.int64) - np.repeat(starts, sizes)
 
 
 def _chunks(sizes: np.ndarray, limit: int) -> Iterator[tuple[int, int]]:
@@ -150,7 +146,7 @@ def rasterize_triangles(tri_px: np.ndarray, height: int, width: int) -> Raster:
         for t0, t1 in _chunks(n_rows, _MAX_ROWS):
             nr = n_rows[t0:t1]
             row_tri = np.repeat(np.arange(t0, t1), nr)  # (R,) index into the kept triangles
-            di = _ramp(nr)
+            di = group_offsets(nr)
             # F of the row's first bounding-box column: (3, R).
             row_f = np.repeat(corner_f[:, t0:t1], nr, axis=1) + step_y[:, row_tri] * di
             sx = step_x[:, row_tri]
@@ -166,7 +162,7 @@ def rasterize_triangles(tri_px: np.ndarray, height: int, width: int) -> Raster:
                 hit_row = np.repeat(np.arange(r0, r1), span[r0:r1])
                 if not len(hit_row):
                     continue
-                dj = lo[hit_row] + _ramp(span[r0:r1])
+                dj = lo[hit_row] + group_offsets(span[r0:r1])
                 # Exact E_0, E_1 (N,) each; one 1-D gather per edge is twice as fast as a 2-D one.
                 e0, e1 = ((np.take(row_f[m], hit_row) + np.take(sx[m], hit_row) * dj + 1) >> 1
                           for m in (0, 1))
@@ -268,7 +264,7 @@ def _edge_band(p: np.ndarray, q: np.ndarray, reach: float, h: int, w: int) -> tu
     k1 = np.minimum(np.floor(u_hi + reach - 0.5), n_u - 1).astype(np.int64)
     count = np.maximum(k1 - k0 + 1, 0)
     e = np.repeat(np.arange(len(p)), count)
-    k = k0[e] + _ramp(count)
+    k = k0[e] + group_offsets(count)
     du = qu - pu
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(du != 0, (qv - pv) / du, 0.0)[e]
@@ -280,7 +276,7 @@ def _edge_band(p: np.ndarray, q: np.ndarray, reach: float, h: int, w: int) -> tu
     l1 = np.minimum(np.floor(np.maximum(va, vb) + reach - 0.5), n_v[e] - 1).astype(np.int64)
     span = np.maximum(l1 - l0 + 1, 0)
     row = np.repeat(np.arange(len(e)), span)
-    line = l0[row] + _ramp(span)
+    line = l0[row] + group_offsets(span)
     e, k, my = e[row], k[row], major_y[e[row]]
     return e, np.where(my, k * w + line, line * w + k)
 

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gimdiff_cli.arrays import group_offsets
+
 # Weight of a border's constraint planes relative to the face planes (both are area-like: edge
 # length squared against triangle area).
 BORDER_WEIGHT = 4.0
@@ -207,7 +209,7 @@ def _gather(start: np.ndarray, items: np.ndarray, keys: np.ndarray) -> tuple[np.
     lo, hi = start[keys], start[keys + 1]
     counts = hi - lo
     owner = np.repeat(np.arange(len(keys)), counts)
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    offsets = group_offsets(counts)
     return owner, items[np.repeat(lo, counts) + offsets]
 
 

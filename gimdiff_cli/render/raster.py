@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gimdiff_cli.arrays import group_offsets
+
 _MAX_CANDIDATES = 1 << 22
 
 
@@ -43,7 +45,7 @@ def rasterize_depth(screen: np.ndarray, depth: np.ndarray, height: int, width: i
 def _draw(fid, screen, depth, lo, size, count, width, face, bary, best) -> None:
     n = count[fid]
     f = np.repeat(fid, n)
-    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    k = group_offsets(n)
     w = size[f, 0]
     px = lo[f, 0] + k % w
     py = lo[f, 1] + k // w
