@@ -43,6 +43,13 @@ def grid_gim(h: int, w: int, chart_cols: int = 1, gap: int = 0, seed: int = 0) -
     return GeometryImage(xyz=xyz, mask=mask, albedo=albedo, chart=chart, meta={"source": "grid_gim"})
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Optimised onnxruntime graphs (runtime/onnx_session.py) go to a folder of this run, not the
+    user's ~/.cache; subprocesses (the CLI tests) inherit it."""
+    os.environ["GIMDIFF_CACHE_DIR"] = str(tmp_path_factory.mktemp("gimdiff-cache"))
+
+
 @pytest.fixture(scope="session")
 def gltf_validate():
     """A function that validates GLB files with the Khronos validator and returns its reports.

@@ -21,7 +21,7 @@ import numpy as np
 
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.runtime.noise import initial_noise
-from gimdiff_cli.runtime.onnx_session import CPU, CUDA, pick_providers, session_options
+from gimdiff_cli.runtime.onnx_session import CPU, CUDA, open_session, pick_providers
 
 DTYPES = {"float32": np.float32, "float16": np.float16}
 
@@ -82,7 +82,6 @@ class OnnxBackend:
             raise InputError(f"--dtype {dtype}: this ONNX bundle is {info['dtype']} (re-export it, with --fp16 "
                              "for float16)")
         providers = pick_providers(device, ort.get_available_providers())
-        options = session_options(threads)
         sessions = {}
         text_dir = path / index["components"]["text_encoder"]
         sentence = folder_kind(text_dir) == SENTENCE_KIND
@@ -99,7 +98,7 @@ class OnnxBackend:
             if graph.get("external_data") and not (f.parent / graph["external_data"]).is_file():
                 raise InputError(f"{f.parent / graph['external_data']}: missing (the weights of {f.name})")
             try:
-                sessions[name] = ort.InferenceSession(str(f), options, providers=providers)
+                sessions[name] = open_session(f, providers, threads, external_data=bool(graph.get("external_data")))
             except Exception as e:  # onnxruntime raises its own exception types, one per failure kind
                 raise InputError(f"{f}: onnxruntime cannot load it ({str(e).splitlines()[0][:300]})") from None
         tokenizer = None if sentence else _clip_tokenizer(path / info.get("tokenizer", "tokenizer/tokenizer.json"))

@@ -146,7 +146,7 @@ class SentenceEncoder:
     def __init__(self, folder: str | os.PathLike, device: str = "cpu", threads: int | None = None) -> None:
         import onnxruntime as ort
 
-        from gimdiff_cli.runtime.onnx_session import pick_providers, session_options
+        from gimdiff_cli.runtime.onnx_session import open_session, pick_providers
 
         self.path = Path(folder)
         if not self.path.is_dir():
@@ -161,8 +161,7 @@ class SentenceEncoder:
         if not model.is_file():
             raise InputError(f"{model}: missing")
         try:
-            self._session = ort.InferenceSession(str(model), session_options(threads),
-                                                 providers=pick_providers(device, ort.get_available_providers()))
+            self._session = open_session(model, pick_providers(device, ort.get_available_providers()), threads)
         except Exception as e:  # onnxruntime raises its own exception types, one per failure kind
             raise InputError(f"{model}: onnxruntime cannot load it ({str(e).splitlines()[0][:300]})") from None
         inputs = sorted(i.name for i in self._session.get_inputs())
