@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import threading
 from pathlib import Path
 
 from gimdiff_cli.errors import InputError
@@ -125,7 +126,7 @@ def open_session(model: str | os.PathLike, providers: list[str], threads: int | 
             return ort.InferenceSession(str(cached), options, providers=providers)
         except Exception:  # a truncated or foreign file under the cache's name: made again below
             pass
-    partial = cached.with_name(f".{cached.stem}.{os.getpid()}.onnx")
+    partial = cached.with_name(f".{cached.stem}.{os.getpid()}.{threading.get_ident()}.onnx")  # one per writer
     try:
         folder.mkdir(parents=True, exist_ok=True)
         options = session_options(threads)
