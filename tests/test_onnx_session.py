@@ -3,6 +3,9 @@ and computes the same bits; a bad or unwritable cache never stops a session from
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -98,3 +101,12 @@ def test_a_graph_onnxruntime_refuses_still_raises(cache, tmp_path):
     with pytest.raises(Exception):
         open_session(bad, [CPU])
     assert not list(cache.glob("*.onnx")) and not list(cache.glob(".*"))
+
+
+def test_a_bad_setting_is_one_line_from_the_cli(tmp_path):
+    env = dict(os.environ, GIMDIFF_ORT_CACHE="maybe")
+    out = subprocess.run([sys.executable, "-m", "gimdiff_cli", "generate", "a blue mug", "-o", str(tmp_path / "m.glb")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode != 0 and not (tmp_path / "m.glb").exists()
+    assert out.stderr.strip().splitlines()[-1].startswith("gimdiff: error: GIMDIFF_ORT_CACHE='maybe'"), out.stderr
+    assert "Traceback" not in out.stderr

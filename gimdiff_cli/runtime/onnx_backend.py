@@ -99,6 +99,8 @@ class OnnxBackend:
                 raise InputError(f"{f.parent / graph['external_data']}: missing (the weights of {f.name})")
             try:
                 sessions[name] = open_session(f, providers, threads, external_data=bool(graph.get("external_data")))
+            except InputError:  # a bad $GIMDIFF_ORT_* setting says so itself
+                raise
             except Exception as e:  # onnxruntime raises its own exception types, one per failure kind
                 raise InputError(f"{f}: onnxruntime cannot load it ({str(e).splitlines()[0][:300]})") from None
         tokenizer = None if sentence else _clip_tokenizer(path / info.get("tokenizer", "tokenizer/tokenizer.json"))

@@ -162,6 +162,8 @@ class SentenceEncoder:
             raise InputError(f"{model}: missing")
         try:
             self._session = open_session(model, pick_providers(device, ort.get_available_providers()), threads)
+        except InputError:  # a bad $GIMDIFF_ORT_* setting says so itself
+            raise
         except Exception as e:  # onnxruntime raises its own exception types, one per failure kind
             raise InputError(f"{model}: onnxruntime cannot load it ({str(e).splitlines()[0][:300]})") from None
         inputs = sorted(i.name for i in self._session.get_inputs())
