@@ -1,15 +1,15 @@
 # The embedded default model (docs/default-model.md): the paper's recipe in miniature, on a CPU.
 #
-#   python -m gimdiff_cli.train.default_data runs/default --layout slots --slot-core-penalty 0
+#   python -m gimdiff_cli.train.default_data runs/default --layout slots
 #                                                               # synth -> convert (256 px) -> slot layouts at 64 px -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (2 h 20 min to 3 h 20 min, 2 cores)
+#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (2 h 35 min to 3 h 05 min, 2 cores)
 #   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
 #
 # Relative paths are taken from the working directory (run from the repository root).
 
 data:
   # `gimdiff synth all` converted, captions joined, and laid out in one slot layout per category
-  # (convert/slots.py; the templates, first version, in its slots.json): the packed atlases' layouts
+  # (convert/slots.py, core slots; the templates in its slots.json): the packed atlases' layouts
   # varied within a category and samples blended them (issue 14, session 9). runs/default/gims holds
   # the packed atlases (64 px, charts 4 px apart) that the models before session 10 trained on.
   path: runs/default/gims_slots
