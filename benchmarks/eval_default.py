@@ -27,7 +27,7 @@ never makes, and three paraphrases with words the caption templates do not use) 
   body's radius).
 
 Speed: `gimdiff generate "a red mushroom with white spots" -o x.glb` as a process (start to file
-written), median of 3, on the ONNX path (the default) and with --backend torch.
+written), median of 3 after one untimed run, on the ONNX path (the default) and with --backend torch.
 """
 
 from __future__ import annotations
@@ -218,11 +218,14 @@ def process_seconds(model_args: list[str], repeats: int = 3) -> float:
     # A user's shell sets no thread limits: drop the one-core setting of _common for the child.
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(repeats):
+        # One untimed run first: the first on a machine also optimises and caches onnxruntime's
+        # graphs (runtime/onnx_session.py), which every later run reads.
+        for i in range(repeats + 1):
             start = time.perf_counter()
             out = subprocess.run([sys.executable, "-m", "gimdiff_cli", "generate", SPEED_PROMPT, "-o",
                                   str(Path(tmp) / "x.glb"), *model_args], capture_output=True, text=True, env=env)
-            times.append(time.perf_counter() - start)
+            if i:
+                times.append(time.perf_counter() - start)
             if out.returncode:
                 raise SystemExit(f"generate failed: {out.stderr[-500:]}")
     return statistics.median(times)
