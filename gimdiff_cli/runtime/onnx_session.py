@@ -13,6 +13,7 @@ the key holds the CPU's identity with the graph's bytes and onnxruntime's versio
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import platform
@@ -80,6 +81,7 @@ def cache_folder() -> Path | None:
     return Path(root) / "onnxruntime"
 
 
+@functools.cache  # read once a process: a generation opens four graphs
 def _cpu_identity() -> str:
     """The CPU's model and instruction-set flags (Linux), else what platform knows of it."""
     try:
