@@ -160,6 +160,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
+    from gimdiff_cli.api import model_smoothing
     from gimdiff_cli.models.bundle import load_bundle
     from gimdiff_cli.models.patch_codec import is_patch_config
     from gimdiff_cli.sampling.schedule import Schedule
@@ -172,7 +173,9 @@ def main() -> None:
     schedule = Schedule.from_config(bundle.scheduler_config)
     azimuth = bundle.index.get("geometry", {}).get("azimuth", "cossin")
     resolution = int(bundle.index.get("defaults", {}).get("resolution", 64))
-    smooth = args.smooth if args.smooth is not None else int(bundle.index.get("defaults", {}).get("smooth", 0))
+    smoothing = model_smoothing(bundle.index.get("defaults", {}))
+    if args.smooth is not None:
+        smoothing["smooth"] = args.smooth
     doc = {"machine": machine(), "model": str(args.model), "x0": [], "one_step": []}
 
     items = read_items(args.data)
@@ -210,7 +213,7 @@ def main() -> None:
                                            [prompts[k % len(prompts)] for k in range(len(floor[c]))], resolution,
                                            azimuth)
                 _, x0 = one_call(bundle, schedule, zg_c, za_c, ctx_c, t)
-                scored = [sq.score_gim(g, {"smooth": smooth}, 2048, k)
+                scored = [sq.score_gim(g, smoothing, 2048, k)
                           for k, g in enumerate(to_gims(bundle.geometry_vae, x0, azimuth))]
                 per.append({**sq.set_scores([s[0] for s in scored], refs[c]["clouds"], 2048),
                             **sq.summary([s[1] for s in scored])})
@@ -218,7 +221,8 @@ def main() -> None:
             doc["one_step"].append({"t": t, **mean})
             rows.append([t, f"{mean['1-NNA']:.1%}", f"{mean['COV']:.1%}", f"{mean['MMD'] * 1e3:.2f}",
                          f"{mean['long']:.1%}", f"{mean['angle']:.1f}", f"{mean['components']:.1f}"])
-        print(f"\n### one step from the floor set (mean over {len(categories)} categories; extraction smooth={smooth})\n")
+        print(f"\n### one step from the floor set (mean over {len(categories)} categories; extraction "
+              f"smooth={smoothing['smooth']}, radius {smoothing['smooth_radius']})\n")
         print(table(["t", "1-NNA", "COV", "MMD (CD x 1e3)", "long-face share", "face angle (deg)", "mask components"],
                     rows))
     if args.trajectory:

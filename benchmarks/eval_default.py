@@ -257,7 +257,7 @@ def main() -> None:
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float, help="as generate's option (default: --guidance)")
     ap.add_argument("--min-chart-pixels", type=int, help="as generate's option (default: one latent cell)")
-    ap.add_argument("--smooth", type=int, help="as generate's option (default: the model's, else 0)")
+    ap.add_argument("--smooth", type=int, help="iterations, as generate's option (default: the model's)")
     ap.add_argument("--captions", type=Path, help="training captions.jsonl: prompts found there are reported")
     ap.add_argument("--grid", type=Path, help="PNG: two samples' figure rows per category")
     ap.add_argument("--json", type=Path)
@@ -268,6 +268,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from exporters.glb import glb_bytes
+    from gimdiff_cli.api import model_smoothing
     from gimdiff_cli.generate import GenerateRequest, generate
     from gimdiff_cli.mesh import extract_mesh
     from gimdiff_cli.models.default import default_model
@@ -283,7 +284,9 @@ def main() -> None:
         print(f"prompts also in the training captions: {clash or 'none'}")
     refs = references()
     backend = open_backend(model)
-    smooth = args.smooth if args.smooth is not None else int(backend.settings.get("defaults", {}).get("smooth", 0))
+    smoothing = model_smoothing(backend.settings.get("defaults", {}))
+    if args.smooth is not None:
+        smoothing["smooth"] = args.smooth
     samples, grid = [], collections.defaultdict(list)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -291,7 +294,7 @@ def main() -> None:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
                                                         geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
-                mesh = extract_mesh(gim, smooth=smooth)
+                mesh = extract_mesh(gim, **smoothing)
                 row = {"prompt": prompt, "category": category, "colour": colour, "seed": seed,
                        "parts": len(mesh.parts), "faces": mesh.num_faces}
                 if mesh.parts:

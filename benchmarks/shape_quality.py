@@ -62,14 +62,14 @@ from _common import machine, table  # noqa: E402  (sets one thread per library b
 import numpy as np  # noqa: E402
 
 from gimdiff_cli import shape_metrics as sm  # noqa: E402
-from gimdiff_cli.api import MeshOptions  # noqa: E402
+from gimdiff_cli.api import MeshOptions, model_smoothing  # noqa: E402
 
 REF_SEED = 1      # synth seed of the references (training used seed 0 only)
 FLOOR_SEED = 2    # synth seed of the floor set: disjoint from both
 VALIDATION_SEEDS = (3, 4)  # --validation: references and floor of their own, so that settings chosen there never see the reported ones
 SAMPLE_SEED = 0   # generation seed (each prompt's batch)
-# As `gimdiff generate` extracts by default (api.MeshOptions); smooth comes from the model's defaults.
-DEFAULT_EXTRACT = {k: v for k, v in MeshOptions().extract_kwargs().items() if k != "smooth"}
+# As `gimdiff generate` extracts by default (api.MeshOptions); smoothing comes from the model's defaults.
+DEFAULT_EXTRACT = {k: v for k, v in MeshOptions().extract_kwargs().items() if k not in ("smooth", "smooth_radius")}
 GRID_SAMPLES = 5
 
 
@@ -396,7 +396,8 @@ def main() -> None:
         from gimdiff_cli.model_card import read_card, slot_templates
 
         args.slots = slot_templates(read_card(model))
-    settings.setdefault("smooth", int(defaults.get("smooth", 0)))  # as `gimdiff generate` extracts
+    for key, value in model_smoothing(defaults).items():  # as `gimdiff generate` extracts
+        settings.setdefault(key, value)
     n, timing = args.per_category, {"generate": 0.0, "extract and statistics": 0.0}
     tmp = None
     if args.work is None:

@@ -47,6 +47,7 @@ def layout_statistics(folder: Path) -> dict[str, tuple[float, float, float]]:
 
 def picture(folders: list[Path], synth: Path, categories: list[str], size: int = 128) -> np.ndarray:
     """Rows of categories: per object, source mesh | each folder's clay | the last folder textured."""
+    from gimdiff_cli.api import model_smoothing
     from gimdiff_cli.bundle_index import INDEX
     from gimdiff_cli.convert.load import load_mesh
     from gimdiff_cli.gim import load_gim
@@ -57,8 +58,7 @@ def picture(folders: list[Path], synth: Path, categories: list[str], size: int =
     from shape_quality import DEFAULT_EXTRACT  # noqa: E402 (a sibling script: benchmarks/ is on sys.path)
 
     # As shape_quality extracts the default model's samples: generate's mesh options, its smoothing.
-    smooth = read_json_object(default_model() / INDEX).get("defaults", {}).get("smooth", 0)
-    settings = {**DEFAULT_EXTRACT, "smooth": int(smooth)}
+    settings = {**DEFAULT_EXTRACT, **model_smoothing(read_json_object(default_model() / INDEX).get("defaults", {}))}
     rows = []
     for c in categories:
         panels = []

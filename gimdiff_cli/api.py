@@ -44,6 +44,7 @@ if TYPE_CHECKING:  # (for the annotations only: these import trimesh and scipy)
     from gimdiff_cli.mesh import MeshParts
 
 Progress = Callable[[int, int], None]
+DEFAULT_SMOOTH_RADIUS = 2  # mesh.smooth.DEFAULT_RADIUS (not imported: it would load scipy; a test keeps them equal)
 
 
 class NoSurface(InputError):
@@ -61,16 +62,26 @@ class MeshOptions:
     max_faces: int | None = None        # polygon budget (quadric decimation, parts in proportion)
     smooth: int | None = None           # within-chart smoothing iterations before triangulating; None: the
                                         # model's default for a generated GIM (bundle defaults.smooth), else 0
+    smooth_radius: int | None = None    # its window half-size in pixels; None: the model's default for a
+                                        # generated GIM (bundle defaults.smooth_radius), else 2
     max_edge_ratio: float = 16.0        # the jump guard K (mesh.triangulate.DEFAULT_MAX_EDGE_RATIO); 0 = off
     diagonal: str = "crease"            # how 2x2 blocks split (mesh.triangulate.DIAGONALS; DEFAULT_DIAGONAL)
 
-    def extract_kwargs(self, default_smooth: int = 0) -> dict:
-        """-> keyword arguments of `gimdiff_cli.mesh.extract_mesh`; `default_smooth` stands in for
-        smooth None."""
+    def extract_kwargs(self, default_smooth: int = 0, default_smooth_radius: int = DEFAULT_SMOOTH_RADIUS) -> dict:
+        """-> keyword arguments of `gimdiff_cli.mesh.extract_mesh`; `default_smooth` and
+        `default_smooth_radius` stand in for smooth and smooth_radius None."""
         crease = None if self.crease_angle is None or self.crease_angle >= 180 else float(self.crease_angle)
         return {"merge_parts": self.merge_parts, "stitch": self.stitch, "crease_angle": crease,
                 "max_faces": self.max_faces, "max_edge_ratio": self.max_edge_ratio, "diagonal": self.diagonal,
-                "smooth": default_smooth if self.smooth is None else self.smooth}
+                "smooth": default_smooth if self.smooth is None else self.smooth,
+                "smooth_radius": default_smooth_radius if self.smooth_radius is None else self.smooth_radius}
+
+
+def model_smoothing(defaults: dict) -> dict:
+    """A bundle's generation `defaults` -> how its generated GIMs are smoothed, as extract_mesh
+    keywords: {"smooth": iterations (0 when unset), "smooth_radius": window half-size in pixels}."""
+    return {"smooth": int(defaults.get("smooth", 0)),
+            "smooth_radius": int(defaults.get("smooth_radius", DEFAULT_SMOOTH_RADIUS))}
 
 
 def mesh_options(options: MeshOptions | None = None, **overrides) -> MeshOptions:
@@ -79,14 +90,15 @@ def mesh_options(options: MeshOptions | None = None, **overrides) -> MeshOptions
 
 
 def extract(gim: GeometryImage | str | os.PathLike, options: MeshOptions | None = None, *,
-            default_smooth: int = 0, **overrides) -> MeshParts:
+            default_smooth: int = 0, default_smooth_radius: int = DEFAULT_SMOOTH_RADIUS, **overrides) -> MeshParts:
     """A GIM (or the path of a GIM .npz) -> its mesh: one part per chart, UVs at pixel centres, the
     albedo as texture, with `options` and `overrides` (MeshOptions' fields). A GIM with no 2x2
     block of valid pixels within a chart gives a mesh without parts, which `export` refuses."""
     from gimdiff_cli.mesh import extract_mesh
 
     gim = gim if isinstance(gim, GeometryImage) else load_gim(gim)
-    return extract_mesh(gim, **mesh_options(options, **overrides).extract_kwargs(default_smooth))
+    kwargs = mesh_options(options, **overrides).extract_kwargs(default_smooth, default_smooth_radius)
+    return extract_mesh(gim, **kwargs)
 
 
 def export(mesh: MeshParts, path: str | os.PathLike) -> list[Path]:
@@ -139,7 +151,8 @@ class Sample:
 
     gim: the decoded GeometryImage; its meta holds prompt, negative, seed, sample, steps, guidance.
     prompt: the Prompt it came from; index: which of that prompt's samples it is (0 .. n - 1).
-    default_smooth: the model's smoothing default, used where MeshOptions.smooth is None.
+    default_smooth, default_smooth_radius: the model's smoothing defaults (iterations, window
+        half-size in pixels), used where MeshOptions.smooth and smooth_radius are None.
     timings: seconds of the sampler batch it was part of (text, sampling, decode), shared by
         every sample of that batch.
     """
@@ -148,6 +161,7 @@ class Sample:
     prompt: Prompt
     index: int = 0
     default_smooth: int = 0
+    default_smooth_radius: int = DEFAULT_SMOOTH_RADIUS
     timings: dict = field(default_factory=dict)
     _mesh: tuple = field(default=(), init=False, repr=False)  # (MeshOptions, MeshParts) of the last mesh()
 
@@ -156,7 +170,8 @@ class Sample:
         The last one is kept, so save() and preview() with the same options extract once."""
         opts = mesh_options(options, **overrides)
         if not self._mesh or self._mesh[0] != opts:
-            self._mesh = (opts, extract(self.gim, opts, default_smooth=self.default_smooth))
+            self._mesh = (opts, extract(self.gim, opts, default_smooth=self.default_smooth,
+                                        default_smooth_radius=self.default_smooth_radius))
         return self._mesh[1]
 
     def save(self, path: str | os.PathLike, options: MeshOptions | None = None, **overrides) -> list[Path]:
@@ -242,7 +257,7 @@ class Model:
         size = batch_size or max(len(items), 1)
         chunks = [items[i:i + size] for i in range(0, len(items), size)]
         total = (steps or self.default_steps) * len(chunks)
-        smooth = int(self.defaults.get("smooth", 0))
+        smooth = {f"default_{k}": v for k, v in model_smoothing(self.defaults).items()}
         samples: list[Sample] = []
         for c, chunk in enumerate(chunks):
             req = GenerateRequest(batch=tuple(chunk), num_samples=num_samples, steps=steps, guidance=guidance,
@@ -252,7 +267,7 @@ class Model:
             done = c * (total // len(chunks))
             step = (lambda i, n, done=done: progress(done + i, total)) if progress else None
             result = generate(self.backend, req, progress=step)
-            samples += [Sample(gim, chunk[k // num_samples], k % num_samples, smooth, result.timings)
+            samples += [Sample(gim, chunk[k // num_samples], k % num_samples, timings=result.timings, **smooth)
                         for k, gim in enumerate(result.gims)]
         return samples
 

@@ -60,6 +60,14 @@ def test_mesh_options_have_the_defaults_of_the_commands():
     assert tuple(choices) == DIAGONALS
     assert options.smooth is None and options.extract_kwargs()["smooth"] == flags["smooth"] == 0
     assert options.extract_kwargs(default_smooth=2)["smooth"] == 2
+    from gimdiff_cli.mesh.smooth import DEFAULT_RADIUS
+
+    assert gimdiff_cli.api.DEFAULT_SMOOTH_RADIUS == DEFAULT_RADIUS
+    assert options.smooth_radius is None and options.extract_kwargs()["smooth_radius"] == flags["smooth_radius"] \
+        == DEFAULT_RADIUS
+    assert options.extract_kwargs(default_smooth_radius=5)["smooth_radius"] == 5
+    assert gimdiff_cli.api.model_smoothing({"smooth": 3, "smooth_radius": 4}) == {"smooth": 3, "smooth_radius": 4}
+    assert gimdiff_cli.api.model_smoothing({}) == {"smooth": 0, "smooth_radius": DEFAULT_RADIUS}
     assert gimdiff_cli.MeshOptions(crease_angle=180).extract_kwargs()["crease_angle"] is None
 
 
@@ -109,6 +117,7 @@ def test_samples_mesh_save_and_picture_themselves(model, tmp_path):
     assert mug.mesh() is mesh and mug.mesh(gimdiff_cli.MeshOptions()) is mesh, "kept for the same options"
     assert len(mug.mesh(merge_parts=True).parts) == 1 < len(mesh.parts)
     assert mug.default_smooth == model.defaults.get("smooth", 0)
+    assert mug.default_smooth_radius == model.defaults.get("smooth_radius", gimdiff_cli.api.DEFAULT_SMOOTH_RADIUS)
     paths = mug.save(tmp_path / "mug.glb") + [mug.save_gim(tmp_path / "mug.npz"), mug.preview(tmp_path / "mug.png")]
     assert [p.name for p in paths] == ["mug.glb", "mug.npz", "mug.png"]
     assert same_gim(gimdiff_cli.load_gim(tmp_path / "mug.npz"), mug.gim)

@@ -149,17 +149,18 @@ def test_smooth_and_jump_guard_options_reach_the_extractor(tmp_path, monkeypatch
     plain = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "a.glb")])
     assert plain.exit_code == 0, plain.output
     smooth = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "b.glb"),
-                                  "--smooth", "2", "--max-edge-ratio", "0", "--diagonal", "shorter"])
+                                  "--smooth", "2", "--smooth-radius", "3", "--max-edge-ratio", "0", "--diagonal", "shorter"])
     assert smooth.exit_code == 0, smooth.output
-    assert [(kw["smooth"], kw["max_edge_ratio"], kw["diagonal"]) for kw in seen] == \
-        [(0, DEFAULT_MAX_EDGE_RATIO, "crease"), (2, 0.0, "shorter")]
+    assert [(kw["smooth"], kw["smooth_radius"], kw["max_edge_ratio"], kw["diagonal"]) for kw in seen] == \
+        [(0, 2, DEFAULT_MAX_EDGE_RATIO, "crease"), (2, 3, 0.0, "shorter")]
     assert (tmp_path / "a.glb").read_bytes() != (tmp_path / "b.glb").read_bytes(), "smoothing moved vertices"
     assert runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "c.glb"), "--smooth", "-1"]).exit_code == 2
+    assert runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "c.glb"), "--smooth-radius", "0"]).exit_code == 2
     bad = runner.invoke(main, ["extract", str(EXAMPLE), "-o", str(tmp_path / "d.glb"), "--diagonal", "diagonal"])
     assert bad.exit_code == 2 and "'diagonal' is not one of" in bad.output and not (tmp_path / "d.glb").exists()
 
 
-def test_generate_takes_smooth_from_the_bundle_unless_given(tmp_path, monkeypatch):
+def test_generate_takes_smoothing_from_the_bundle_unless_given(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
     import gimdiff_cli.mesh as mesh
@@ -172,15 +173,17 @@ def test_generate_takes_smooth_from_the_bundle_unless_given(tmp_path, monkeypatc
 
     def open_with_smooth(*args, **kwargs):  # a bundle whose defaults ask for smoothing
         engine = real_open(*args, **kwargs)
-        engine.settings = {**engine.settings, "defaults": {**engine.settings.get("defaults", {}), "smooth": 3}}
+        defaults = {**engine.settings.get("defaults", {}), "smooth": 3, "smooth_radius": 5}
+        engine.settings = {**engine.settings, "defaults": defaults}
         return engine
 
-    monkeypatch.setattr(mesh, "extract_mesh", lambda gim, **kw: seen.append(kw["smooth"]) or real_extract(gim, **kw))
+    monkeypatch.setattr(mesh, "extract_mesh",
+                        lambda gim, **kw: seen.append((kw["smooth"], kw["smooth_radius"])) or real_extract(gim, **kw))
     monkeypatch.setattr(runtime, "open_backend", open_with_smooth)
     monkeypatch.delenv("GIMDIFF_MODEL", raising=False)
     runner = CliRunner()
-    for extra in ([], ["--smooth", "0"], ["--smooth", "1"]):
+    for extra in ([], ["--smooth", "0"], ["--smooth", "1", "--smooth-radius", "3"]):
         out = runner.invoke(main, ["generate", "a red mug", "-o", str(tmp_path / "m.glb"), "--steps", "2", *extra])
         assert out.exit_code == 0, out.output
-    assert seen == [3, 0, 1]
+    assert seen == [(3, 5), (0, 5), (1, 3)]
 

@@ -33,15 +33,16 @@ def blob_mask():
     return mask
 
 
-def test_affine_charts_are_unchanged_including_borders_and_corners():
+@pytest.mark.parametrize("radius", [2, 4])
+def test_affine_charts_are_unchanged_including_borders_and_corners(radius):
     xyz = affine(I, J).astype(np.float32)
     for mask in (np.ones((N, N), bool), blob_mask()):
-        out = smooth_positions(xyz, mask, None, iterations=3)
+        out = smooth_positions(xyz, mask, None, iterations=3, radius=radius)
         np.testing.assert_allclose(out[mask], xyz[mask], atol=1e-6)
     # Square charts side by side, each its own affine map: corners of every chart stay put.
     chart = ((I // 12) * 4 + J // 12).astype(np.int32)
     xyz = (affine(I, J) + chart[..., None] * np.array([0.0, 0.0, 0.3])).astype(np.float32)
-    out = smooth_positions(xyz, np.ones((N, N), bool), chart, iterations=2)
+    out = smooth_positions(xyz, np.ones((N, N), bool), chart, iterations=2, radius=radius)
     np.testing.assert_allclose(out, xyz, atol=1e-6)
 
 
@@ -77,6 +78,33 @@ def test_a_fold_keeps_its_crease():
     assert abs(np.mean(fold[:, 1] - fold[:, 0]) / np.sqrt(2)) < 0.3 * S
     plain = smooth_positions(noisy.astype(np.float32), mask, crease_angle=180)[:, N // 2]
     assert np.mean(plain[:, 1] - plain[:, 0]) / np.sqrt(2) > 0.5 * S
+
+
+def test_a_wider_window_removes_patch_scale_noise_and_keeps_a_fold():
+    """The default model's generated GIMs are noisy at the scale of its 4 x 4 geometry patches
+    (docs/default-model.md): each patch off by its own amount. A 9 x 9 window (radius 4, as the
+    model ships) flattens that far better than the 5 x 5 one and still keeps a 90-degree fold."""
+    rng = np.random.default_rng(0)
+    clean = affine(I, J)
+    normal = plane_normal(clean.reshape(-1, 3))
+    steps = np.kron(rng.normal(scale=0.5 * S, size=(N // 4, N // 4)), np.ones((4, 4)))  # one offset per patch
+    noisy = (clean + steps[..., None] * normal).astype(np.float32)
+    mask = np.ones((N, N), bool)
+
+    def off_plane(out):
+        return np.sqrt(np.mean(((out - clean) @ normal) ** 2))
+
+    narrow, wide = (off_plane(smooth_positions(noisy, mask, radius=r)) for r in (2, 4))
+    assert wide < 0.8 * narrow and wide < 0.55 * off_plane(noisy), (narrow / S, wide / S)  # 0.65, 0.45
+    fold = fold_xyz()
+    out = smooth_positions(fold.astype(np.float32), mask, radius=4)
+    u = J - N // 2
+    np.testing.assert_allclose(out[abs(u) >= 4], fold[abs(u) >= 4], atol=1e-6)
+    assert np.abs(out - fold).max() < 0.4 * S  # the fold line rounds by a third of a spacing (0.05 at radius 2)
+    noisy = fold + rng.normal(scale=0.5 * S, size=fold.shape)
+    out = smooth_positions(noisy.astype(np.float32), mask, radius=4).astype(np.float64)
+    angle = np.degrees(np.arccos(abs(plane_normal(out[u < -6]) @ plane_normal(out[u > 6]))))
+    assert abs(angle - 90) < 3, angle
 
 
 def test_charts_touching_in_the_image_never_mix():

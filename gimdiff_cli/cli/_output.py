@@ -46,6 +46,8 @@ def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: b
     beside = {"is_flag": False, "flag_value": BESIDE, "metavar": "[PNG]"} if preview_beside else {}
     smooth_help = "Smooth positions within each chart for N iterations before triangulating (0 = off; docs/mesh.md)"
     smooth_help += "." if smooth_default is not None else "; default: the model's, else 0."
+    radius_help = "Smoothing window: (2R + 1) x (2R + 1) pixels"
+    radius_help += "." if smooth_default is not None else "; default: the model's, else 2."
     options = [
         click.option("--merge-parts", is_flag=True, help="Write one mesh instead of one part per chart."),
         click.option("--stitch/--no-stitch", default=True, show_default=True,
@@ -55,6 +57,9 @@ def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: b
         click.option("--max-faces", type=click.IntRange(1, None), help="Polygon budget: decimate the parts in proportion."),
         click.option("--smooth", type=click.IntRange(0, 100), default=smooth_default, metavar="N",
                      show_default=smooth_default is not None, help=smooth_help),
+        click.option("--smooth-radius", type=click.IntRange(1, 16), metavar="R",  # mesh.smooth.DEFAULT_RADIUS
+                     default=2 if smooth_default is not None else None, show_default=smooth_default is not None,
+                     help=radius_help),
         click.option("--max-edge-ratio", default=16.0,  # mesh.triangulate.DEFAULT_MAX_EDGE_RATIO (a test checks)
                      show_default=True, type=click.FloatRange(0, None), metavar="K",
                      help="Drop faces with an edge over K times the chart's median pixel spacing (jumps; 0 = off)."),
@@ -75,11 +80,13 @@ def mesh_options(command=None, smooth_default: int | None = 0, preview_beside: b
 
 def mesh_settings(options: dict) -> tuple[dict, str | None, float]:
     """Pop the `mesh_options` values -> (extract_mesh keyword arguments, preview path, explode).
-    `smooth` is None when the command left it unset (generate fills in the model's default)."""
+    `smooth` and `smooth_radius` are None when the command left them unset (generate fills in the
+    model's defaults)."""
     crease = options.pop("crease_angle")
     extract = {"merge_parts": options.pop("merge_parts"), "stitch": options.pop("stitch"),
                "crease_angle": None if crease >= 180 else crease, "max_faces": options.pop("max_faces"),
-               "smooth": options.pop("smooth"), "max_edge_ratio": options.pop("max_edge_ratio"),
+               "smooth": options.pop("smooth"), "smooth_radius": options.pop("smooth_radius"),
+               "max_edge_ratio": options.pop("max_edge_ratio"),
                "diagonal": options.pop("diagonal")}
     return extract, options.pop("preview"), options.pop("explode")
 

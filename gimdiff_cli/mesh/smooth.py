@@ -33,6 +33,13 @@ the normal term), while across a 90-degree fold they turn 8, 45, 82 degrees over
 pixels at the fold, so neighbours across it drop out: the fitted halves stay at 90.0 +- 0.1 degrees and the fold line moves 0.08 spacings inward
 (0.75 without the term; a noise-free fold line moves 0.07 spacings and the rest stays). 35 leaves more noise
 (0.13, and 0.44 instead of 0.34 at twice the noise); 60 starts to round the fold (0.26).
+
+Why a wider window can be right (radius 4 for the default model's generated GIMs, its bundle's
+defaults.smooth_radius): their noise is at the scale of its 4 x 4 geometry patches, which a 5 x 5
+window barely averages. The first fit then spans the same wider window, so its normals blur
+within a few pixels of a fold and the fold line rounds more (0.29 spacings for a noise-free
+90-degree fold at radius 4); normals from a 5 x 5 first fit would keep it sharp but read the patch
+steps as creases and keep them (docs/mesh.md has the numbers).
 """
 
 from __future__ import annotations
@@ -40,12 +47,13 @@ from __future__ import annotations
 import numpy as np
 
 DEFAULT_CREASE_ANGLE = 45.0
+DEFAULT_RADIUS = 2
 DEFAULT_MAX_EDGE_RATIO = 4.0  # noise moves a neighbour 1-2 reference spacings; a jump moves it further
 _SINGULAR = 0.05  # det of the centred (du, dv) covariance, pixels^4: a full 5x5 window gives ~0.8
 
 
 def smooth_positions(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray | None = None,
-                     iterations: int = 2, radius: int = 2,
+                     iterations: int = 2, radius: int = DEFAULT_RADIUS,
                      crease_angle: float = DEFAULT_CREASE_ANGLE,
                      max_edge_ratio: float = DEFAULT_MAX_EDGE_RATIO) -> np.ndarray:
     """Smooth positions within each chart (module docstring); returns a new (H, W, 3) array.
@@ -87,7 +95,7 @@ def smooth_positions(xyz: np.ndarray, mask: np.ndarray, chart: np.ndarray | None
     return out
 
 
-def smooth_gim(gim, iterations: int = 2, radius: int = 2, crease_angle: float = DEFAULT_CREASE_ANGLE,
+def smooth_gim(gim, iterations: int = 2, radius: int = DEFAULT_RADIUS, crease_angle: float = DEFAULT_CREASE_ANGLE,
                max_edge_ratio: float = DEFAULT_MAX_EDGE_RATIO):
     """A GeometryImage with its positions smoothed by `smooth_positions` (same mask, charts, albedo)."""
     from dataclasses import replace

@@ -197,6 +197,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
     ap.add_argument("--geometry-guidance", type=float, help="default guidance scale of its geometry stream")
     ap.add_argument("--smooth", type=int, help="default within-chart smoothing iterations of generated GIMs")
+    ap.add_argument("--smooth-radius", type=int, help="their default window half-size in pixels")
     ap.add_argument("--data", type=Path, help="the convert folder it was trained on (default: the run's data.path)")
     ap.add_argument("--synth-captions", type=Path, help="synth's captions.jsonl for the card's categories and "
                     "colours (default: DATA/../synth/captions.jsonl)")
@@ -208,7 +209,8 @@ def main(argv: list[str] | None = None) -> None:
             print(path)
         return
     defaults = {k: v for k, v in (("steps", args.steps), ("guidance", args.guidance),
-                                  ("geometry_guidance", args.geometry_guidance), ("smooth", args.smooth))
+                                  ("geometry_guidance", args.geometry_guidance), ("smooth", args.smooth),
+                                  ("smooth_radius", args.smooth_radius))
                 if v is not None}
     out = ship(args.trained, args.out, defaults=defaults, data=args.data, records=args.synth_captions)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
