@@ -389,6 +389,34 @@ def test_resume_at_a_stage_boundary_names_config_changes(tmp_path, sample):
     assert events[-1]["type"] == "done"
 
 
+def test_a_decoder_only_stage_added_after_the_pair_keeps_the_latents(tmp_path, sample):
+    """The albedo VAE's decoder fine-tuned after the diffusion stages, by resuming with a stage
+    added: its encoder (so every latent the base and pair learned), its latent scale and the pair
+    stay bit for bit; only the decoder moves."""
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.train.config import config_from_dict
+    from gimdiff_cli.train.loop import train
+
+    cfg = short(sample, "stages.3.steps=2")
+    before = load_bundle(train(cfg, tmp_path / "run"))
+    d = cfg.to_dict()
+    d["stages"].append({**d["stages"][1], "steps": 4, "decoder_only": True, "lr": 1e-2})
+    after = load_bundle(train(config_from_dict(d), tmp_path / "run", resume=True))
+    a, b = before.albedo_vae.state_dict(), after.albedo_vae.state_dict()
+    kept = [k for k in a if k.startswith(("encoder.", "quant_conv."))]
+    moved = [k for k in a if k.startswith(("decoder.", "post_quant_conv."))]
+    assert kept and moved and len(kept) + len(moved) == len(a)
+    assert all(torch.equal(a[k], b[k]) for k in kept)
+    assert sum(not torch.equal(a[k], b[k]) for k in moved) > len(moved) // 2
+    assert after.albedo_vae.config.scaling_factor == before.albedo_vae.config.scaling_factor
+    assert after.albedo_vae.config.shift_factor == before.albedo_vae.config.shift_factor
+    pa, pb = before.pair.state_dict(), after.pair.state_dict()
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert after.index["training"]["stages"][-1]["decoder_only"] is True
+    with pytest.raises(ValueError, match="decoder_only: for vae and albedo_vae stages only"):
+        config_from_dict({**d, "stages": [{**d["stages"][3], "decoder_only": True}]})
+
+
 def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 

@@ -107,6 +107,10 @@ class StageConfig:
     # pair stages of patch-encoded runs: grow a zero-initialised pixel head of this width onto the
     # geometry branch as the stage starts, if it has none (models/pixel_head.py); 0: none.
     geometry_head: int = 0
+    # vae and albedo_vae stages: train the decoder alone (encoder and quant_conv frozen, the latent
+    # scale kept). The latents stay exactly what they were, so a base and pair already trained on
+    # them stay valid: a VAE's reconstruction can be improved after the diffusion stages.
+    decoder_only: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in STAGE_KINDS:
@@ -119,6 +123,8 @@ class StageConfig:
         if self.geometry_head < 0 or (self.geometry_head and self.kind != "pair"):
             raise ValueError(f"geometry_head: want a width >= 0, on pair stages only (kind {self.kind!r}), "
                              f"got {self.geometry_head}")
+        if self.decoder_only and self.kind not in ("vae", "albedo_vae"):
+            raise ValueError(f"decoder_only: for vae and albedo_vae stages only (kind {self.kind!r})")
         if self.warmup < 0 or self.lr <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError(f"warmup, weight_decay, grad_clip want >= 0 and lr > 0: got warmup={self.warmup}, "
                              f"lr={self.lr}, weight_decay={self.weight_decay}, grad_clip={self.grad_clip}")

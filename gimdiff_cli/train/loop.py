@@ -215,7 +215,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     if stage.resolution % factor:
         raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
     stages.grow(models, cfg.stages[: i + 1], cfg.seed)
-    objective = stages.objective(stage.kind, models)
+    objective = stages.objective(stage.kind, models, stage.decoder_only)
     stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
     named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
@@ -319,7 +319,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         ema.copy_to_params()
     stages.set_gradient_checkpointing(stage.kind, models, False)
     models.freeze_all()
-    if stage.kind in stages.VAE_KINDS:
+    if stage.kind in stages.VAE_KINDS and not stage.decoder_only:  # a frozen encoder keeps its latents' scale
         stats = stages.latent_statistics(models, stage.kind, items, cfg.seed, i, stage.resolution, micro, dist.rank,
                                          dist.world)
         name = stages.VAE_KINDS[stage.kind]

@@ -4,6 +4,7 @@
 |--------|----------------------------------------|---------------------------------|------|
 | `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
 | `albedo_vae` | `albedo_vae`                     | everything else                 | `albedo_vae_loss` on the albedo atlas (bases made from scratch only) |
+| either VAE stage with `decoder_only` | that VAE's decoder and post_quant_conv | everything else, its encoder too | the same; the latent scale is not measured again |
 | `pair` | `pair.geometry`, `pair.geometry_head`, `pair.communication` | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed; an x0-predicting geometry branch (patch codec) has MSE to x0 weighted by `sample_loss_weight` |
 | `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
 
@@ -240,11 +241,16 @@ class BaseObjective(nn.Module):
         return loss, {"albedo": loss.detach()}
 
 
-def objective(kind: str, models: Models) -> nn.Module:
-    """The stage's objective with exactly its trained modules requiring grad (all in train mode)."""
+def objective(kind: str, models: Models, decoder_only: bool = False) -> nn.Module:
+    """The stage's objective with exactly its trained modules requiring grad (all in train mode);
+    `decoder_only` (VAE stages): of the VAE only its decoder and post_quant_conv."""
     models.freeze_all()
     for _, module in models.modules(kind):
         module.requires_grad_(True).train()
+        if decoder_only:  # (a patch codec has neither: its `vae` stage is refused below)
+            for frozen in (getattr(module, "encoder", None), getattr(module, "quant_conv", None)):
+                if frozen is not None:
+                    frozen.requires_grad_(False)
     if kind == "vae":
         if not list(models.geometry_vae.parameters()):
             raise InputError(f"{models.bundle}: a `vae` stage trains the geometry VAE, but this bundle's geometry "
