@@ -1,0 +1,111 @@
+"""Where an albedo VAE's round-trip error is: chart borders, colour patterns, flat colour.
+
+    python benchmarks/albedo_roundtrip.py TORCH_BUNDLE [TORCH_BUNDLE ...] [--work DIR] [--slots T.json] [--json OUT.json]
+
+The references of shape_quality.py (fresh synth objects, seed 1, 12 a category, laid out in the
+first bundle's slot templates; `--work` reuses shape_quality's cache), encoded (posterior mean) and
+decoded by each bundle's albedo VAE, as training and generation use it. Error: mean absolute
+difference inside the mask in 0..255 units, averaged over the three channels. Reported per object
+and averaged per category, then over categories (shape_quality's round-trip column), pooled over
+all chart pixels, and pooled over three kinds of chart pixel:
+
+- border: on a chart's edge (4-neighbour distance 1 to the background, which is black);
+- pattern: at least 3 from the edge, next to a colour step (spots, stripes, panels: a neighbour
+  differing by more than 0.1 in the sum of |difference| over channels, in [-1, 1] units);
+- flat: at least 3 from the edge, no colour step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, table  # noqa: E402  (sets one thread per library before numpy)
+
+import numpy as np  # noqa: E402
+
+STEP = 0.1  # a colour step: sum over channels of |difference| to a 4-neighbour, [-1, 1] units
+
+
+def pixel_kinds(albedo: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+    """albedo: (N, 3, H, W) in [-1, 1]; mask: (N, H, W) bool -> kind -> (N, H, W) bool."""
+    from scipy import ndimage
+
+    depth = np.stack([ndimage.distance_transform_cdt(m, metric="taxicab") for m in mask])
+    step = np.zeros(mask.shape, bool)
+    dx = np.abs(np.diff(albedo, axis=3)).sum(1) > STEP
+    dy = np.abs(np.diff(albedo, axis=2)).sum(1) > STEP
+    step[:, :, 1:] |= dx
+    step[:, :, :-1] |= dx
+    step[:, 1:] |= dy
+    step[:, :-1] |= dy
+    inner = depth >= 3
+    return {"border": depth == 1, "pattern": inner & step, "flat": inner & ~step}
+
+
+def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
+    """One bundle's round trip of the (N, 3, H, W) albedos -> the numbers of the table."""
+    import torch
+
+    from gimdiff_cli.models.bundle import load_bundle
+
+    vae = load_bundle(bundle_path).albedo_vae.float()
+    with torch.no_grad():
+        x = torch.from_numpy(albedo)
+        rt = vae.decode(vae.encode(x).latent_dist.mean).sample.clamp(-1, 1).numpy()
+    err = np.abs(rt - albedo).mean(1) * 127.5
+    per_object = np.array([e[m].mean() for e, m in zip(err, mask)])
+    by_category = [per_object[[c == k for c in categories]].mean() for k in dict.fromkeys(categories)]
+    kinds = pixel_kinds(albedo, mask)
+    return {"per_object": float(np.mean(by_category)), "pooled": float(err[mask].mean()),
+            **{k: float(err[sel].mean()) for k, sel in kinds.items()},
+            "share": {k: float(sel.sum() / mask.sum()) for k, sel in kinds.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("bundles", type=Path, nargs="+", help="torch bundles (their albedo VAEs)")
+    ap.add_argument("--per-category", type=int, default=12)
+    ap.add_argument("--work", type=Path, help="cache folder for the references (shape_quality's --work)")
+    ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
+                    help="the slot templates (default: those the first bundle's model card names)")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+
+    from shape_quality import REF_SEED, slotted_set
+
+    from gimdiff_cli.model_card import read_card, slot_templates
+    from gimdiff_cli.synth.categories import CATEGORIES
+    from gimdiff_cli.train.data import unrotated_arrays
+
+    templates = args.slots or slot_templates(read_card(args.bundles[0]))
+    if templates is None:
+        sys.exit(f"{args.bundles[0]}: no model card names slot templates: pass --slots")
+    tmp = None if args.work else tempfile.TemporaryDirectory(prefix="albedo_roundtrip.")
+    work = args.work or Path(tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    sets = slotted_set(work, REF_SEED, list(CATEGORIES), args.per_category, 64, templates)
+    items = [(c, npz) for c, pairs in sets.items() for _, npz in pairs]
+    arrays = [unrotated_arrays(npz, 64, "cossin") for _, npz in items]
+    albedo = np.stack([a for _, a in arrays])
+    mask = np.stack([g[-1] for g, _ in arrays]) > 0
+    rows, doc = [], {"machine": machine(), "objects": len(items), "bundles": {}}
+    for path in args.bundles:
+        r = measure(path, albedo, mask, [c for c, _ in items])
+        doc["bundles"][str(path)] = r
+        rows.append([str(path), f"{r['per_object']:.2f}", f"{r['pooled']:.2f}",
+                     *(f"{r[k]:.1f} ({100 * r['share'][k]:.0f} %)" for k in ("border", "pattern", "flat"))])
+    print(f"albedo VAE round trip, /255 inside the mask ({len(items)} references; {doc['machine']})\n")
+    print(table(["bundle", "per object", "pooled", "border (share)", "pattern (share)", "flat (share)"], rows))
+    if args.json:
+        args.json.write_text(json.dumps(doc, indent=1))
+    if tmp:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
