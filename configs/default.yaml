@@ -2,8 +2,9 @@
 #
 #   python -m gimdiff_cli.train.default_data runs/default --layout slots
 #                                                               # synth -> convert (256 px) -> slot layouts at 64 px -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the four stages below (2 h 35 min to 3 h 05 min, 2 cores)
-#   python -m gimdiff_cli.models.default runs/default/run/model   # -> gimdiff_cli/assets/default_model
+#   gimdiff train configs/default.yaml -o runs/default/run     # the six stages below (3 h 40 min to 4 h 25 min, 2 cores)
+#   python -m gimdiff_cli.models.default runs/default/run/model --steps 20 --guidance 3 --geometry-guidance 2 \
+#       --smooth 2 --smooth-radius 4                           # -> gimdiff_cli/assets/default_model
 #
 # Relative paths are taken from the working directory (run from the repository root).
 
@@ -34,6 +35,11 @@ stages:
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 6000, lr: 5.0e-4, warmup: 200, lr_schedule: cosine}
   # A second pair cycle, warm-restarted lower: the first one's loss was still falling at its end (issue 14).
   - {kind: pair,       resolution: 64, batch_size: 32, steps: 4000, lr: 2.5e-4, warmup: 100, lr_schedule: cosine}
+  # A third, warm-restarted again (session 13): the loss still fell (geometry 0.072 -> 0.067) and so did MMD.
+  - {kind: pair,       resolution: 64, batch_size: 32, steps: 5000, lr: 2.0e-4, warmup: 100, lr_schedule: cosine}
+  # The albedo VAE's decoder alone, last (its encoder and so every latent the base and pair learned
+  # stay as they are): 10 minutes that take its training L1 0.107 -> 0.082.
+  - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 1500, lr: 5.0e-4, warmup: 50, lr_schedule: cosine, decoder_only: true}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}
