@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, table  # noqa: E402  (sets one thread per library before numpy)
 
 import numpy as np  # noqa: E402
+from albedo_roundtrip import load_atlases, per_object, round_trip_error  # noqa: E402
 
 
 def atlases(folder: Path, bleed: bool):
@@ -31,11 +32,8 @@ def atlases(folder: Path, bleed: bool):
     import torch
 
     from gimdiff_cli.mesh.texture import bleed_texture
-    from gimdiff_cli.train.data import unrotated_arrays
 
-    arrays = [unrotated_arrays(f, 64, "cossin") for f in sorted(folder.glob("*.npz"))]
-    albedo = np.stack([a for _, a in arrays])
-    mask = np.stack([g[-1] for g, _ in arrays]) > 0
+    albedo, mask = load_atlases(sorted(folder.glob("*.npz")))
     if bleed:
         u8 = np.clip((albedo.transpose(0, 2, 3, 1) + 1) * 127.5 + 0.5, 0, 255).astype(np.uint8)
         u8 = np.stack([bleed_texture(x, m) for x, m in zip(u8, mask)])
@@ -55,7 +53,7 @@ def run(vae_config: Path, train, refs, steps: int) -> list[float]:
     opt = torch.optim.AdamW(vae.parameters(), lr=1e-3, weight_decay=0.01)
     g = torch.Generator().manual_seed(0)
     (ta, tm), (ra, rm) = train, refs
-    inside = rm[:, 0] > 0
+    refs_albedo, inside = ra.numpy(), rm[:, 0].numpy() > 0
     errors = []
     for s in range(steps):
         f = (s + 1) / 50 if s < 50 else 0.1 + 0.45 * (1 + math.cos(math.pi * (s - 50) / (steps - 50)))
@@ -71,11 +69,8 @@ def run(vae_config: Path, train, refs, steps: int) -> list[float]:
         opt.step()
         if (s + 1) % 200 == 0 or s + 1 == steps:
             vae.eval()
-            with torch.no_grad():
-                rt = vae.decode(vae.encode(ra).latent_dist.mean).sample.clamp(-1, 1)
+            errors.append(float(per_object(round_trip_error(vae, refs_albedo), inside).mean()))
             vae.train()
-            e = (rt - ra).abs().mean(1) * 127.5
-            errors.append(float(np.mean([e[k][inside[k]].mean() for k in range(len(e))])))
     return errors
 
 

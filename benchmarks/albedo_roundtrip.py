@@ -47,19 +47,37 @@ def pixel_kinds(albedo: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
     return {"border": depth == 1, "pattern": inner & step, "flat": inner & ~step}
 
 
-def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
-    """One bundle's round trip of the (N, 3, H, W) albedos -> the numbers of the table."""
+def load_atlases(paths) -> tuple[np.ndarray, np.ndarray]:
+    """GIM .npz paths -> (albedo (N, 3, 64, 64) float32 in [-1, 1], mask (N, 64, 64) bool), as training reads them."""
+    from gimdiff_cli.train.data import unrotated_arrays
+
+    arrays = [unrotated_arrays(p, 64, "cossin") for p in paths]
+    return np.stack([a for _, a in arrays]), np.stack([g[-1] for g, _ in arrays]) > 0
+
+
+def round_trip_error(vae, albedo: np.ndarray) -> np.ndarray:
+    """(N, 3, H, W) albedo through `vae` (posterior mean) -> (N, H, W) absolute error in /255, channel mean."""
     import torch
 
+    with torch.no_grad():
+        rt = vae.decode(vae.encode(torch.from_numpy(albedo)).latent_dist.mean).sample.clamp(-1, 1).numpy()
+    return np.abs(rt - albedo).mean(1) * 127.5
+
+
+def per_object(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, H, W) error and mask -> (N,) mean error inside each object's mask."""
+    return np.array([e[m].mean() for e, m in zip(err, mask)])
+
+
+def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
+    """One bundle's round trip of the (N, 3, H, W) albedos -> the numbers of the table."""
     from gimdiff_cli.models.bundle import load_bundle
 
     vae = load_bundle(bundle_path).albedo_vae.float()
-    with torch.no_grad():
-        x = torch.from_numpy(albedo)
-        rt = vae.decode(vae.encode(x).latent_dist.mean).sample.clamp(-1, 1).numpy()
-    err = np.abs(rt - albedo).mean(1) * 127.5
-    per_object = np.array([e[m].mean() for e, m in zip(err, mask)])
-    by_category = [per_object[[c == k for c in categories]].mean() for k in dict.fromkeys(categories)]
+    vae.eval()
+    err = round_trip_error(vae, albedo)
+    objects = per_object(err, mask)
+    by_category = [objects[[c == k for c in categories]].mean() for k in dict.fromkeys(categories)]
     kinds = pixel_kinds(albedo, mask)
     return {"per_object": float(np.mean(by_category)), "pooled": float(err[mask].mean()),
             **{k: float(err[sel].mean()) for k, sel in kinds.items()},
@@ -80,7 +98,6 @@ def main() -> None:
 
     from gimdiff_cli.model_card import read_card, slot_templates
     from gimdiff_cli.synth.categories import CATEGORIES
-    from gimdiff_cli.train.data import unrotated_arrays
 
     templates = args.slots or slot_templates(read_card(args.bundles[0]))
     if templates is None:
@@ -90,9 +107,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     sets = slotted_set(work, REF_SEED, list(CATEGORIES), args.per_category, 64, templates)
     items = [(c, npz) for c, pairs in sets.items() for _, npz in pairs]
-    arrays = [unrotated_arrays(npz, 64, "cossin") for _, npz in items]
-    albedo = np.stack([a for _, a in arrays])
-    mask = np.stack([g[-1] for g, _ in arrays]) > 0
+    albedo, mask = load_atlases([npz for _, npz in items])
     rows, doc = [], {"machine": machine(), "objects": len(items), "bundles": {}}
     for path in args.bundles:
         r = measure(path, albedo, mask, [c for c, _ in items])
