@@ -28,17 +28,12 @@ from albedo_roundtrip import load_atlases, per_object, round_trip_error  # noqa:
 
 
 def atlases(folder: Path, bleed: bool):
-    """(N, 3, 64, 64) float32 albedo in [-1, 1] and (N, 1, 64, 64) float32 mask of every GIM in `folder`."""
+    """(N, 3, 64, 64) float32 albedo in [-1, 1] and (N, 1, 64, 64) float32 mask of every GIM in `folder`,
+    the background black or bled (data.albedo_background)."""
     import torch
 
-    from gimdiff_cli.mesh.texture import bleed_texture
-
-    albedo, mask = load_atlases(sorted(folder.glob("*.npz")))
-    if bleed:
-        u8 = np.clip((albedo.transpose(0, 2, 3, 1) + 1) * 127.5 + 0.5, 0, 255).astype(np.uint8)
-        u8 = np.stack([bleed_texture(x, m) for x, m in zip(u8, mask)])
-        albedo = u8.transpose(0, 3, 1, 2).astype(np.float32) / 127.5 - 1
-    return torch.from_numpy(np.ascontiguousarray(albedo, np.float32)), torch.from_numpy(mask[:, None].astype(np.float32))
+    albedo, mask = load_atlases(sorted(folder.glob("*.npz")), "bleed" if bleed else "black")
+    return torch.from_numpy(albedo), torch.from_numpy(mask[:, None].astype(np.float32))
 
 
 def run(vae_config: Path, train, refs, steps: int) -> list[float]:

@@ -1,6 +1,7 @@
 """Where an albedo VAE's round-trip error is: chart borders, colour patterns, flat colour.
 
-    python benchmarks/albedo_roundtrip.py TORCH_BUNDLE [TORCH_BUNDLE ...] [--work DIR] [--slots T.json] [--json OUT.json]
+    python benchmarks/albedo_roundtrip.py TORCH_BUNDLE [TORCH_BUNDLE ...] [--work DIR] [--slots T.json]
+                                          [--background black|bleed] [--json OUT.json]
 
 The references of shape_quality.py (fresh synth objects, seed 1, 12 a category, laid out in the
 first bundle's slot templates; `--work` reuses shape_quality's cache), encoded (posterior mean) and
@@ -9,7 +10,8 @@ difference inside the mask in 0..255 units, averaged over the three channels. Re
 and averaged per category, then over categories (shape_quality's round-trip column), pooled over
 all chart pixels, and pooled over three kinds of chart pixel:
 
-- border: on a chart's edge (4-neighbour distance 1 to the background, which is black);
+- border: on a chart's edge (4-neighbour distance 1 to the background: black, or bled with
+  `--background bleed` for a VAE trained so);
 - pattern: at least 3 from the edge, next to a colour step (spots, stripes, panels: a neighbour
   differing by more than 0.1 in the sum of |difference| over channels, in [-1, 1] units);
 - flat: at least 3 from the edge, no colour step.
@@ -47,11 +49,12 @@ def pixel_kinds(albedo: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
     return {"border": depth == 1, "pattern": inner & step, "flat": inner & ~step}
 
 
-def load_atlases(paths) -> tuple[np.ndarray, np.ndarray]:
-    """GIM .npz paths -> (albedo (N, 3, 64, 64) float32 in [-1, 1], mask (N, 64, 64) bool), as training reads them."""
+def load_atlases(paths, albedo_background: str = "black") -> tuple[np.ndarray, np.ndarray]:
+    """GIM .npz paths -> (albedo (N, 3, 64, 64) float32 in [-1, 1], mask (N, 64, 64) bool), as training
+    reads them (albedo_background: "black" or "bleed", as data.albedo_background)."""
     from gimdiff_cli.train.data import unrotated_arrays
 
-    arrays = [unrotated_arrays(p, 64, "cossin") for p in paths]
+    arrays = [unrotated_arrays(p, 64, "cossin", albedo_background) for p in paths]
     return np.stack([a for _, a in arrays]), np.stack([g[-1] for g, _ in arrays]) > 0
 
 
@@ -91,6 +94,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, help="cache folder for the references (shape_quality's --work)")
     ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
                     help="the slot templates (default: those the first bundle's model card names)")
+    ap.add_argument("--background", choices=("black", "bleed"), default="black",
+                    help="what the encoder reads outside the charts: the bundle's training data.albedo_background")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -107,8 +112,8 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     sets = slotted_set(work, REF_SEED, list(CATEGORIES), args.per_category, 64, templates)
     items = [(c, npz) for c, pairs in sets.items() for _, npz in pairs]
-    albedo, mask = load_atlases([npz for _, npz in items])
-    rows, doc = [], {"machine": machine(), "objects": len(items), "bundles": {}}
+    albedo, mask = load_atlases([npz for _, npz in items], args.background)
+    rows, doc = [], {"machine": machine(), "objects": len(items), "background": args.background, "bundles": {}}
     for path in args.bundles:
         r = measure(path, albedo, mask, [c for c, _ in items])
         doc["bundles"][str(path)] = r

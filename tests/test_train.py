@@ -86,6 +86,8 @@ def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
         (good + "stages: [{kind: vae, steps: many}]\n", "stages.0.steps: want an integer, got 'many'"),
         (good + "stages: [{kind: gan}]\n", "stages.0: kind: want one of vae, albedo_vae, pair, base, got 'gan'"),
         (good + "stages: [{kind: vae}]\nema: {decay: 2}\n", "ema: decay: want 0 <= decay < 1"),
+        ("data: {path: d, albedo_background: grey}\nbase: {path: b}\nstages: [{kind: vae}]\n",
+         "data: albedo_background: want one of black, bleed, got 'grey'"),
         ("data: {path: d}\nstages: [{kind: vae}]\n", "data.path and base.path are required"),
     ]:
         bad.write_text(text)
@@ -161,6 +163,27 @@ def test_rotation_turns_albedo_and_geometry_together(sample):
     for k in (1, 2, 3):
         gk, ak = sample_arrays(path, 32, k, "cossin")
         assert np.array_equal(gk, np.rot90(g0, k, axes=(1, 2))) and np.array_equal(ak, np.rot90(a0, k, axes=(1, 2)))
+
+
+def test_a_bled_albedo_background_keeps_the_charts_and_the_geometry(sample):
+    from gimdiff_cli.train.data import unrotated_arrays
+
+    path = sorted(sample["gims"].glob("*.npz"))[1]
+    g0, a0 = unrotated_arrays(path, 32, "cossin")
+    g1, a1 = unrotated_arrays(path, 32, "cossin", "bleed")
+    inside = g0[-1] > 0
+    assert np.array_equal(g0, g1) and np.array_equal(a0[:, inside], a1[:, inside])
+    assert (a0[:, ~inside] == -1.0).all(0).mean() > 0.5, "converted atlases are mostly black outside the charts"
+    # Every background pixel now holds a colour some chart pixel has, that of a nearest one.
+    chart_colours = {tuple(c) for c in a1[:, inside].T}
+    assert {tuple(c) for c in a1[:, ~inside].T} <= chart_colours
+    rows, cols = np.nonzero(inside)
+    for r, c in [(0, 0), (31, 31), (0, 31)]:
+        if not inside[r, c]:
+            d = (rows - r) ** 2 + (cols - c) ** 2
+            assert tuple(a1[:, r, c]) in {tuple(a1[:, rows[k], cols[k]]) for k in np.flatnonzero(d == d.min())}
+    with pytest.raises(ValueError, match="albedo_background"):
+        unrotated_arrays(path, 32, "cossin", "white")
 
 
 def test_sample_order_is_sharded_deterministic_and_independent_of_world_size():
@@ -417,6 +440,25 @@ def test_a_decoder_only_stage_added_after_the_pair_keeps_the_latents(tmp_path, s
         config_from_dict({**d, "stages": [{**d["stages"][3], "decoder_only": True}]})
 
 
+def test_a_bled_background_reaches_the_albedo_vae_its_latent_scale_and_the_pair(tmp_path, sample):
+    import dataclasses
+
+    from gimdiff_cli.train.checkpoint import latest_checkpoint, load_checkpoint
+    from gimdiff_cli.train.loop import train
+
+    def run(name, *extra):  # the tiny config's albedo VAE and pair stages, two steps each
+        cfg = load_config(TINY, sets(sample, *SHORT, "stages.1.steps=2", "stages.3.steps=2", "log_every=1", *extra))
+        train(dataclasses.replace(cfg, stages=(cfg.stages[1], cfg.stages[3])), tmp_path / name)
+        losses = [(r["kind"], r["loss"]) for r in rows(tmp_path / name) if "loss" in r]
+        return losses, load_checkpoint(latest_checkpoint(tmp_path / name))[1]["albedo_vae"]
+
+    (black, black_scale), (bled, bled_scale) = run("black"), run("bled", "data.albedo_background=bleed")
+    assert [k for k, _ in black] == [k for k, _ in bled] == ["albedo_vae"] * 2 + ["pair"] * 2
+    # The same weights, batches and noise at the first step: only the atlases' backgrounds differ.
+    assert all(a != b for (_, a), (_, b) in zip(black, bled)), (black, bled)
+    assert black_scale["scaling_factor"] != bled_scale["scaling_factor"]
+
+
 def test_kill_9_then_resume_reaches_the_same_weights(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 
@@ -577,6 +619,9 @@ def test_a_store_that_does_not_fit_the_run_is_refused_by_name(tmp_path, sample):
         train(apply_override(cfg, f"data.latents=[{tmp_path / 'other_vae'}]"), tmp_path / "a")
     with pytest.raises(InputError, match=r"draws rotations \[0, 90\], the store holds \[0\]"):
         train(apply_override(cfg, f"data.latents=[{tmp_path / 'one_rotation'}]"), tmp_path / "b")
+    with pytest.raises(InputError, match="one_rotation.*albedo encoded with a black background.*bleed"):
+        bled = apply_override(apply_override(cfg, "data.rotations=[0]"), "data.albedo_background=bleed")
+        train(apply_override(bled, f"data.latents=[{tmp_path / 'one_rotation'}]"), tmp_path / "d")
     (tmp_path / "one_rotation" / "chunk_00000.safetensors").unlink()
     with pytest.raises(InputError, match="chunk_00000.safetensors: missing"):
         train(apply_override(apply_override(cfg, "data.rotations=[0]"), f"data.latents=[{tmp_path / 'one_rotation'}]"),

@@ -33,8 +33,10 @@ def _rotations(ctx, param, value: str) -> tuple[int, ...]:
 @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
 @click.option("--dtype", default="float32", show_default=True, type=click.Choice(["float32", "float16"]),
               help="Storage precision (float16 halves the files, about 1e-3 relative error).")
+@click.option("--albedo-background", default="black", show_default=True, type=click.Choice(["black", "bleed"]),
+              help="The atlases' background as the run's data.albedo_background sets it.")
 def precompute(bundle, data, output, resolution, rotations, contexts, shard, chunk_size, batch_size, device,
-               dtype) -> None:
+               dtype, albedo_background) -> None:
     """Encode every GIM of DATA (a `gimdiff convert DIR -o OUTDIR` folder) with BUNDLE's frozen VAEs
     into sharded posterior files that `gimdiff train` reads through `data.latents` (docs/training.md).
     Deterministic, resumable (a second run skips finished chunks) and shardable like `convert --shard`."""
@@ -52,7 +54,7 @@ def precompute(bundle, data, output, resolution, rotations, contexts, shard, chu
 
         summary = run(bundle, data, output, resolution=resolution, rotations=rotations, contexts=contexts,
                       shard=shard, chunk_size=chunk_size, batch_size=batch_size, device=device, dtype=dtype,
-                      progress=progress)
+                      albedo_background=albedo_background, progress=progress)
     message(f"{summary.objects} objects: {summary.written} chunks encoded, {summary.skipped} already done"
             + (f", {summary.others} left to other shards" if summary.others else ""))
     written([summary.out])

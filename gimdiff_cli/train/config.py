@@ -22,6 +22,7 @@ from gimdiff_cli.errors import InputError
 STAGE_KINDS = ("vae", "albedo_vae", "pair", "base")
 PRECISIONS = ("auto", "fp32", "bf16")
 LR_SCHEDULES = ("constant", "cosine")
+ALBEDO_BACKGROUNDS = ("black", "bleed")  # what the albedo holds outside the mask (train/data.py)
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,10 @@ class DataConfig:
     # read its posteriors (and contexts) instead of GIMs, with no encoder in the step. Stages at
     # other resolutions encode on the fly. Results are those of encoding on the fly.
     latents: tuple[str, ...] = ()
+    # What the albedo atlases hold outside the charts when a stage reads them: "black" (as converted)
+    # or "bleed" (each background pixel takes its nearest chart pixel's colour, as exported textures
+    # do): an albedo VAE then spends nothing on chart edges that no texture shows (train/data.py).
+    albedo_background: str = "black"
 
     def __post_init__(self) -> None:
         bad = [r for r in self.rotations if r not in (0, 90, 180, 270)]
@@ -51,6 +56,9 @@ class DataConfig:
             raise ValueError(f"num_workers: want >= 0, got {self.num_workers}")
         if self.cache_mb < 0:
             raise ValueError(f"cache_mb: want >= 0, got {self.cache_mb}")
+        if self.albedo_background not in ALBEDO_BACKGROUNDS:
+            raise ValueError(f"albedo_background: want one of {', '.join(ALBEDO_BACKGROUNDS)}, "
+                             f"got {self.albedo_background!r}")
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 | array (one sample)  | shape          | dtype   | content                                                        |
 |---------------------|----------------|---------|----------------------------------------------------------------|
 | `geometry`          | (C + 1, r, r)  | float32 | model-space positions (`to_model_space`, C = 4 for cossin), then the mask as +-1 |
-| `albedo`            | (3, r, r)      | float32 | sRGB albedo mapped from 0..255 to [-1, 1]                       |
+| `albedo`            | (3, r, r)      | float32 | sRGB albedo mapped from 0..255 to [-1, 1]; outside the mask black or bled (`unrotated_arrays`) |
 | `caption`           | str            |         | one of the object's captions, or "" (no captions, or dropped)   |
 | `seed`              | int            |         | seeds this sample's noise (VAE posterior draws, diffusion noise) |
 | `timestep`          | int            |         | its diffusion timestep, uniform in [0, T)                       |
@@ -29,6 +29,7 @@ import numpy as np
 
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim import load_gim, to_model_space
+from gimdiff_cli.train.config import ALBEDO_BACKGROUNDS
 
 
 @dataclass(frozen=True)
@@ -109,16 +110,30 @@ def _pool(xyz, mask, chart, albedo, f: int):
     return xyz_out.astype(np.float32), valid, np.round(alb_out).astype(np.uint8)
 
 
-def sample_arrays(path: Path, resolution: int, rotation: int, azimuth: str) -> tuple[np.ndarray, np.ndarray]:
+def sample_arrays(path: Path, resolution: int, rotation: int, azimuth: str,
+                  albedo_background: str = "black") -> tuple[np.ndarray, np.ndarray]:
     """One GIM file -> (geometry (C + 1, r, r), albedo (3, r, r)) float32, rotated by `rotation`
     quarter turns on the image axes (the same for both: they stay pixel-aligned)."""
-    return rotated(*unrotated_arrays(path, resolution, azimuth), rotation)
+    return rotated(*unrotated_arrays(path, resolution, azimuth, albedo_background), rotation)
 
 
-def unrotated_arrays(path: Path, resolution: int, azimuth: str) -> tuple[np.ndarray, np.ndarray]:
-    """`sample_arrays` before the rotation: (geometry (C + 1, r, r), albedo (3, r, r)) float32."""
+def unrotated_arrays(path: Path, resolution: int, azimuth: str,
+                     albedo_background: str = "black") -> tuple[np.ndarray, np.ndarray]:
+    """`sample_arrays` before the rotation: (geometry (C + 1, r, r), albedo (3, r, r)) float32.
+
+    albedo_background: "black" keeps the atlas as stored (converted atlases are black outside the
+    charts); "bleed" sets every pixel outside the mask to the colour of its nearest chart pixel, at
+    the training resolution (mesh.texture.bleed_texture). Exported textures are bled anyway, so the
+    background is never seen; bled, it has no edges for an albedo VAE to spend its latents on
+    (benchmarks/albedo_background.py)."""
+    if albedo_background not in ALBEDO_BACKGROUNDS:
+        raise ValueError(f"albedo_background: want one of {', '.join(ALBEDO_BACKGROUNDS)}, got {albedo_background!r}")
     gim = load_gim(path)
     xyz, mask, albedo = resample_gim(gim.xyz, gim.mask, gim.chart, gim.albedo, resolution)
+    if albedo_background == "bleed":
+        from gimdiff_cli.mesh.texture import bleed_texture
+
+        albedo = bleed_texture(albedo, mask)
     pos = to_model_space(xyz, mask, azimuth)
     geometry = np.concatenate([pos, np.where(mask, 1.0, -1.0).astype(np.float32)[..., None]], -1)
     return (np.ascontiguousarray(geometry.transpose(2, 0, 1), dtype=np.float32),
@@ -201,8 +216,10 @@ class GIMDataset:
     worker holds its own): reading and resampling a GIM is a pure function of its file, so a
     cached sample is exactly a fresh one. Once the budget is full, new objects are read each time."""
 
-    def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0, latents=None):
+    def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0, latents=None,
+                 albedo_background: str = "black"):
         self.stream, self.resolution, self.azimuth = stream, int(resolution), azimuth
+        self.albedo_background = albedo_background  # unrotated_arrays
         self.cache_bytes, self._cache, self._used = int(cache_bytes), {}, 0
         self.latents = latents  # a checked latents.LatentStore: posteriors instead of images
 
@@ -213,7 +230,8 @@ class GIMDataset:
             return {**self.latents.sample(spec.index, spec.rotation, spec.caption), **keys}
         arrays = self._cache.get(spec.index)
         if arrays is None:
-            arrays = unrotated_arrays(self.stream.items[spec.index].path, self.resolution, self.azimuth)
+            arrays = unrotated_arrays(self.stream.items[spec.index].path, self.resolution, self.azimuth,
+                                      self.albedo_background)
             size = sum(a.nbytes for a in arrays)
             if self._used + size <= self.cache_bytes:
                 self._cache[spec.index], self._used = arrays, self._used + size
@@ -241,16 +259,18 @@ def collate(samples: list[dict]) -> dict:
 
 def micro_batches(stream: SampleStream, resolution: int, azimuth: str, *, start_step: int, steps: int, rank: int,
                   world: int, grad_accum: int, batch_size: int, num_workers: int = 0, cache_bytes: int = 0,
-                  latents=None, pin_memory: bool = False):
+                  latents=None, pin_memory: bool = False, albedo_background: str = "black"):
     """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order.
     cache_bytes: memory for decoded arrays, per process (GIMDataset); latents: a checked LatentStore
-    to read instead of the GIMs; pin_memory: page-locked batches, for non-blocking copies to a GPU."""
+    to read instead of the GIMs; pin_memory: page-locked batches, for non-blocking copies to a GPU;
+    albedo_background: unrotated_arrays."""
     from torch.utils.data import DataLoader
 
     keys = ([stream.micro_batch(k, j, rank, world, grad_accum, batch_size) for j in range(grad_accum)]
             for k in range(start_step, steps))
     sampler = _Flatten(keys, (steps - start_step) * grad_accum)
-    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes, latents), batch_sampler=sampler,
+    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes, latents, albedo_background),
+                      batch_sampler=sampler,
                       collate_fn=collate, num_workers=num_workers, pin_memory=pin_memory,
                       persistent_workers=False, prefetch_factor=4 if num_workers else None)
 

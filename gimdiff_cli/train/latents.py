@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from gimdiff_cli.errors import InputError
+from gimdiff_cli.train.config import ALBEDO_BACKGROUNDS
 
 __all__ = ["INDEX", "LatentStore", "precompute", "store_key", "module_fingerprint"]
 
@@ -97,13 +98,13 @@ class PrecomputeSummary:
 def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, *, resolution: int,
                rotations: tuple[int, ...] = (0,), contexts: bool = False, shard: tuple[int, int] = (0, 1),
                chunk_size: int = 256, batch_size: int = 8, device: str = "cpu", dtype: str = "float32",
-               progress=None) -> PrecomputeSummary:
+               albedo_background: str = "black", progress=None) -> PrecomputeSummary:
     """Encode every object of the `convert` folder `data` with the torch `bundle`'s VAEs (and, with
     `contexts`, its text encoder) into the store `out` (module docstring).
 
     resolution: training size in pixels (GIMs of another size are resampled as training does);
     rotations: degrees, each of 0/90/180/270; shard: (I, N), this call encodes the chunks c with
-    c mod N == I; progress: called with (chunks done, chunks of this shard) after each chunk.
+    c mod N == I; albedo_background: "black" or "bleed", as the run's data.albedo_background; progress: called with (chunks done, chunks of this shard) after each chunk.
     """
     import torch
     from safetensors.torch import save
@@ -118,6 +119,8 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
         raise InputError(f"rotations {list(rotations)}: want distinct values of 0, 90, 180, 270")
     if dtype not in DTYPES:
         raise InputError(f"dtype {dtype!r}: want {' or '.join(DTYPES)}")
+    if albedo_background not in ALBEDO_BACKGROUNDS:
+        raise InputError(f"albedo background {albedo_background!r}: want {' or '.join(ALBEDO_BACKGROUNDS)}")
     if chunk_size < 1 or batch_size < 1:
         raise InputError("chunk size and batch size must be at least 1")
     bundle, data, out = Path(bundle), Path(data), Path(out)
@@ -136,6 +139,7 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
     azimuth = index.get("geometry", {}).get("azimuth", "cossin")
     header = {"format": FORMAT, "version": VERSION, "resolution": int(resolution), "rotations": list(rotations),
               "chunk_size": int(chunk_size), "dtype": dtype, "contexts": bool(contexts), "azimuth": azimuth,
+              "albedo_background": albedo_background,
               "bundle": str(bundle), "fingerprints": {name: module_fingerprint(v) for name, v in vaes.items()},
               "objects": [store_key(item.path, data) for item in items]}
     out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +157,7 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
     store_dtype = getattr(torch, dtype)
     for k, c in enumerate(todo):
         members = items[c * chunk_size:(c + 1) * chunk_size]
-        arrays = [unrotated_arrays(item.path, resolution, azimuth) for item in members]
+        arrays = [unrotated_arrays(item.path, resolution, azimuth, albedo_background) for item in members]
         tensors: dict[str, torch.Tensor] = {}
         with torch.no_grad():
             for name, vae in vaes.items():
@@ -226,7 +230,7 @@ class LatentStore:
         return frozenset(self.vaes) | ({"contexts"} if self.has_contexts else frozenset())
 
     def check(self, models, items, data_folder: str | os.PathLike, rotations: tuple[int, ...], where: str,
-              kind: str = "pair") -> None:
+              kind: str = "pair", albedo_background: str = "black") -> None:
         """Bind the store to a run's objects for a `kind` stage ("base" reads the albedo posteriors
         only, "pair" both); InputError unless it fits (module docstring)."""
         self.vaes = ("albedo_vae",) if kind == "base" else VAES
@@ -247,6 +251,10 @@ class LatentStore:
         if self.header.get("azimuth", "cossin") != models.azimuth:
             raise InputError(f"{name}: positions in the {self.header.get('azimuth')!r} encoding, the run uses "
                              f"{models.azimuth!r}")
+        stored = self.header.get("albedo_background", "black")  # stores made before the option were black
+        if stored != albedo_background:
+            raise InputError(f"{name}: albedo encoded with a {stored} background, the run's "
+                             f"data.albedo_background is {albedo_background}")
         chunks = sorted({keys[store_key(item.path, data_folder)] // self.chunk_size for item in items})
         lost = [c for c in chunks if not (self.folder / _chunk_name(c)).is_file()]
         if lost:

@@ -203,7 +203,8 @@ def latent_store(cfg: TrainConfig, i: int, models: stages.Models, items) -> Late
     stores = [LatentStore(path) for path in cfg.data.latents]
     store = next((s for s in stores if s.resolution == stage.resolution), None)
     if store is not None:
-        store.check(models, items, cfg.data.path, tuple(cfg.data.rotations), f"stages.{i}", stage.kind)
+        store.check(models, items, cfg.data.path, tuple(cfg.data.rotations), f"stages.{i}", stage.kind,
+                    cfg.data.albedo_background)
     return store
 
 
@@ -255,7 +256,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
                            rank=dist.rank, world=dist.world, grad_accum=stage.grad_accum,
                            batch_size=stage.batch_size, num_workers=cfg.data.num_workers,
                            cache_bytes=(budget - reserved) // max(1, cfg.data.num_workers), latents=store,
-                           pin_memory=dist.device.type == "cuda")
+                           pin_memory=dist.device.type == "cuda", albedo_background=cfg.data.albedo_background)
     batches = iter(loader)
     parts = stages.PARTS[stage.kind]
     # Sums since the last metrics row: loss, parts, grad norm, steps (saved in checkpoints, so that a
@@ -321,7 +322,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     models.freeze_all()
     if stage.kind in stages.VAE_KINDS and not stage.decoder_only:  # a frozen encoder keeps its latents' scale
         stats = stages.latent_statistics(models, stage.kind, items, cfg.seed, i, stage.resolution, micro, dist.rank,
-                                         dist.world)
+                                         dist.world, cfg.data.albedo_background)
         name = stages.VAE_KINDS[stage.kind]
         mean, scale = stages.set_latent_scale(models.module(name), dist.sum(stats))
         emit({"type": "message", "text": f"{name.split('_')[0]} latents: shift_factor {mean:.4f}, "

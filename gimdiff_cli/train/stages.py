@@ -364,7 +364,7 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
 
 @torch.no_grad()
 def latent_statistics(models: Models, kind: str, items, seed: int, stage: int, resolution: int, batch: int,
-                      rank: int, world: int) -> torch.Tensor:
+                      rank: int, world: int, albedo_background: str = "black") -> torch.Tensor:
     """Sum, sum of squares and count (float64, (3,)) of the unscaled posterior samples of the VAE
     a `kind` stage trains (VAE_KINDS), over this rank's share of the stage stream's first
     min(SCALE_SAMPLES, objects) positions, unrotated."""
@@ -375,7 +375,7 @@ def latent_statistics(models: Models, kind: str, items, seed: int, stage: int, r
     stream = SampleStream(tuple(items), seed, stage, (0,), 0.0, models.schedule.num_train_timesteps)
     per_rank = max(1, min(SCALE_SAMPLES, len(items)) // world)
     specs = [stream.spec(q) for q in range(rank * per_rank, (rank + 1) * per_rank)]
-    data = GIMDataset(stream, resolution, models.azimuth)
+    data = GIMDataset(stream, resolution, models.azimuth, albedo_background=albedo_background)
     device = next(vae.parameters()).device
     acc = torch.zeros(3, dtype=torch.float64, device=device)
     for k in range(0, len(specs), batch):
