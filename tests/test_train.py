@@ -303,6 +303,25 @@ def test_dataset_cache_gives_the_fresh_arrays_and_keeps_its_budget(sample):
     assert full._used == len(items) * one and small._used <= one
 
 
+def test_a_bleed_target_stage_reads_the_bled_albedo_turned_with_its_sample(sample):
+    from gimdiff_cli.train.data import GIMDataset, read_items, unrotated_arrays
+
+    items = read_items(sample["gims"])
+    stream = SampleStream(tuple(items), 0, 0, (0, 90, 180, 270), 0.0)
+    for background in ("black", "bleed"):
+        cached, fresh = (GIMDataset(stream, 16, "cossin", b, albedo_background=background, bleed_target=True)
+                         for b in (2**30, 0))
+        for q in range(2 * len(items)):
+            spec = stream.spec(q)
+            geometry, albedo = unrotated_arrays(items[spec.index].path, 16, "cossin", background)
+            _, target = unrotated_arrays(items[spec.index].path, 16, "cossin", "bleed")
+            for data in (cached, fresh):
+                got = data[spec]
+                assert np.array_equal(got["albedo"], np.rot90(albedo, spec.rotation, axes=(1, 2)))
+                assert np.array_equal(got["albedo_target"], np.rot90(target, spec.rotation, axes=(1, 2)))
+    assert "albedo_target" not in GIMDataset(stream, 16, "cossin")[stream.spec(0)]
+
+
 def test_training_with_caches_matches_training_without(tmp_path, sample):
     from gimdiff_cli.train.loop import train
 
@@ -438,6 +457,14 @@ def test_a_decoder_only_stage_added_after_the_pair_keeps_the_latents(tmp_path, s
     assert after.index["training"]["stages"][-1]["decoder_only"] is True
     with pytest.raises(ValueError, match="decoder_only: for vae and albedo_vae stages only"):
         config_from_dict({**d, "stages": [{**d["stages"][3], "decoder_only": True}]})
+    # Again toward bled targets: the encoder still stays, the stage's losses are its own.
+    d["stages"].append({**d["stages"][-1], "bleed_target": True})
+    bled = load_bundle(train(config_from_dict(d), tmp_path / "run", resume=True))
+    c = bled.albedo_vae.state_dict()
+    assert all(torch.equal(a[k], c[k]) for k in kept) and any(not torch.equal(b[k], c[k]) for k in moved)
+    assert bled.index["training"]["stages"][-1] == {**after.index["training"]["stages"][-1], "bleed_target": True}
+    with pytest.raises(ValueError, match="bleed_target: for albedo_vae stages only"):
+        config_from_dict({**d, "stages": [{**d["stages"][3], "bleed_target": True}]})
 
 
 def test_a_bled_background_reaches_the_albedo_vae_its_latent_scale_and_the_pair(tmp_path, sample):

@@ -158,7 +158,8 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
                              "stages": [{"kind": s.kind, "resolution": s.resolution, "steps": s.steps,
                                          "batch_size": s.batch_size,
                                          **({"geometry_head": s.geometry_head} if s.geometry_head else {}),
-                                         **({"decoder_only": True} if s.decoder_only else {})}
+                                         **({"decoder_only": True} if s.decoder_only else {}),
+                                         **({"bleed_target": True} if s.bleed_target else {})}
                                         for s in stages_cfg]}}
     return save_bundle(path, pair=models.pair, albedo_vae=models.albedo_vae, geometry_vae=models.geometry_vae,
                        text_model=getattr(models.text, "model", models.text),  # CLIPText.model, or a SentenceText

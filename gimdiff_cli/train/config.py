@@ -119,6 +119,11 @@ class StageConfig:
     # scale kept). The latents stay exactly what they were, so a base and pair already trained on
     # them stay valid: a VAE's reconstruction can be improved after the diffusion stages.
     decoder_only: bool = False
+    # albedo_vae stages: the decoder's target is the atlas with its background bled (each pixel
+    # outside the charts set to its nearest chart pixel's colour), whatever the encoder reads
+    # (data.albedo_background). Exported textures are bled anyway; a black target asks for a sharp
+    # chart edge that a factor-4 decoder can only ring around, into the border pixels.
+    bleed_target: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in STAGE_KINDS:
@@ -133,6 +138,8 @@ class StageConfig:
                              f"got {self.geometry_head}")
         if self.decoder_only and self.kind not in ("vae", "albedo_vae"):
             raise ValueError(f"decoder_only: for vae and albedo_vae stages only (kind {self.kind!r})")
+        if self.bleed_target and self.kind != "albedo_vae":
+            raise ValueError(f"bleed_target: for albedo_vae stages only (kind {self.kind!r})")
         if self.warmup < 0 or self.lr <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError(f"warmup, weight_decay, grad_clip want >= 0 and lr > 0: got warmup={self.warmup}, "
                              f"lr={self.lr}, weight_decay={self.weight_decay}, grad_clip={self.grad_clip}")

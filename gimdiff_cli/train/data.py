@@ -130,14 +130,24 @@ def unrotated_arrays(path: Path, resolution: int, azimuth: str,
         raise ValueError(f"albedo_background: want one of {', '.join(ALBEDO_BACKGROUNDS)}, got {albedo_background!r}")
     gim = load_gim(path)
     xyz, mask, albedo = resample_gim(gim.xyz, gim.mask, gim.chart, gim.albedo, resolution)
-    if albedo_background == "bleed":
-        from gimdiff_cli.mesh.texture import bleed_texture
-
-        albedo = bleed_texture(albedo, mask)
     pos = to_model_space(xyz, mask, azimuth)
     geometry = np.concatenate([pos, np.where(mask, 1.0, -1.0).astype(np.float32)[..., None]], -1)
-    return (np.ascontiguousarray(geometry.transpose(2, 0, 1), dtype=np.float32),
-            np.ascontiguousarray(albedo.transpose(2, 0, 1), dtype=np.float32) / 127.5 - 1.0)
+    geometry = np.ascontiguousarray(geometry.transpose(2, 0, 1), dtype=np.float32)
+    albedo = np.ascontiguousarray(albedo.transpose(2, 0, 1), dtype=np.float32) / 127.5 - 1.0
+    return geometry, bled(geometry, albedo) if albedo_background == "bleed" else albedo
+
+
+def bled(geometry: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+    """(C + 1, r, r) geometry (the mask last, +-1) and (3, r, r) albedo -> the albedo with every pixel
+    outside the mask set to a nearest chart pixel's value (mesh.texture.nearest_inside, as
+    bleed_texture does for exported textures); without chart pixels, a copy."""
+    from gimdiff_cli.mesh.texture import nearest_inside
+
+    inside = geometry[-1] > 0
+    if inside.all() or not inside.any():
+        return albedo.copy()
+    rows, cols = nearest_inside(inside)
+    return np.ascontiguousarray(albedo[:, rows, cols])
 
 
 def rotated(geometry: np.ndarray, albedo: np.ndarray, rotation: int) -> tuple[np.ndarray, np.ndarray]:
@@ -217,9 +227,10 @@ class GIMDataset:
     cached sample is exactly a fresh one. Once the budget is full, new objects are read each time."""
 
     def __init__(self, stream: SampleStream, resolution: int, azimuth: str, cache_bytes: int = 0, latents=None,
-                 albedo_background: str = "black"):
+                 albedo_background: str = "black", bleed_target: bool = False):
         self.stream, self.resolution, self.azimuth = stream, int(resolution), azimuth
         self.albedo_background = albedo_background  # unrotated_arrays
+        self.bleed_target = bleed_target  # also "albedo_target": the albedo bled (an albedo_vae stage's target)
         self.cache_bytes, self._cache, self._used = int(cache_bytes), {}, 0
         self.latents = latents  # a checked latents.LatentStore: posteriors instead of images
 
@@ -232,10 +243,14 @@ class GIMDataset:
         if arrays is None:
             arrays = unrotated_arrays(self.stream.items[spec.index].path, self.resolution, self.azimuth,
                                       self.albedo_background)
+            if self.bleed_target:  # (a bled albedo is its own bled target)
+                arrays = (*arrays, bled(*arrays) if self.albedo_background == "black" else arrays[1])
             size = sum(a.nbytes for a in arrays)
             if self._used + size <= self.cache_bytes:
                 self._cache[spec.index], self._used = arrays, self._used + size
-        geometry, albedo = rotated(*arrays, spec.rotation)
+        geometry, albedo = rotated(*arrays[:2], spec.rotation)
+        if self.bleed_target:
+            keys["albedo_target"] = np.ascontiguousarray(np.rot90(arrays[2], spec.rotation, axes=(1, 2)))
         return {"geometry": geometry, "albedo": albedo, **keys}
 
 
@@ -248,7 +263,8 @@ def collate(samples: list[dict]) -> dict:
     def stack(arrays) -> torch.Tensor:
         return torch.from_numpy(np.stack(list(arrays)))
 
-    batch = {name: stack(s[name] for s in samples) for name in ("geometry", "albedo", "context") if name in samples[0]}
+    batch = {name: stack(s[name] for s in samples) for name in ("geometry", "albedo", "albedo_target", "context")
+             if name in samples[0]}
     if "posterior" in samples[0]:
         batch["posterior"] = {vae: tuple(stack(s["posterior"][vae][k] for s in samples) for k in (0, 1))
                               for vae in samples[0]["posterior"]}
@@ -259,17 +275,18 @@ def collate(samples: list[dict]) -> dict:
 
 def micro_batches(stream: SampleStream, resolution: int, azimuth: str, *, start_step: int, steps: int, rank: int,
                   world: int, grad_accum: int, batch_size: int, num_workers: int = 0, cache_bytes: int = 0,
-                  latents=None, pin_memory: bool = False, albedo_background: str = "black"):
+                  latents=None, pin_memory: bool = False, albedo_background: str = "black",
+                  bleed_target: bool = False):
     """Collated micro-batches for optimiser steps [start_step, steps), grad_accum per step, in order.
     cache_bytes: memory for decoded arrays, per process (GIMDataset); latents: a checked LatentStore
     to read instead of the GIMs; pin_memory: page-locked batches, for non-blocking copies to a GPU;
-    albedo_background: unrotated_arrays."""
+    albedo_background: unrotated_arrays; bleed_target: also the bled albedo (GIMDataset)."""
     from torch.utils.data import DataLoader
 
     keys = ([stream.micro_batch(k, j, rank, world, grad_accum, batch_size) for j in range(grad_accum)]
             for k in range(start_step, steps))
     sampler = _Flatten(keys, (steps - start_step) * grad_accum)
-    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes, latents, albedo_background),
+    return DataLoader(GIMDataset(stream, resolution, azimuth, cache_bytes, latents, albedo_background, bleed_target),
                       batch_sampler=sampler,
                       collate_fn=collate, num_workers=num_workers, pin_memory=pin_memory,
                       persistent_workers=False, prefetch_factor=4 if num_workers else None)

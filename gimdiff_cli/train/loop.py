@@ -256,7 +256,8 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
                            rank=dist.rank, world=dist.world, grad_accum=stage.grad_accum,
                            batch_size=stage.batch_size, num_workers=cfg.data.num_workers,
                            cache_bytes=(budget - reserved) // max(1, cfg.data.num_workers), latents=store,
-                           pin_memory=dist.device.type == "cuda", albedo_background=cfg.data.albedo_background)
+                           pin_memory=dist.device.type == "cuda", albedo_background=cfg.data.albedo_background,
+                           bleed_target=stage.bleed_target)
     batches = iter(loader)
     parts = stages.PARTS[stage.kind]
     # Sums since the last metrics row: loss, parts, grad norm, steps (saved in checkpoints, so that a

@@ -5,6 +5,7 @@
 | `vae`  | `geometry_vae`                         | everything else                 | `geometry_vae_loss` on model-space GIMs + mask |
 | `albedo_vae` | `albedo_vae`                     | everything else                 | `albedo_vae_loss` on the albedo atlas (bases made from scratch only) |
 | either VAE stage with `decoder_only` | that VAE's decoder and post_quant_conv | everything else, its encoder too | the same; the latent scale is not measured again |
+| `albedo_vae` with `bleed_target` | as without | as without | `albedo_vae_loss` toward the atlas with its background bled (data.GIMDataset's "albedo_target") |
 | `pair` | `pair.geometry`, `pair.geometry_head`, `pair.communication` | base UNet, both VAEs, text      | MSE to the v target (epsilon for epsilon bases) on the albedo and the geometry latent, summed; an x0-predicting geometry branch (patch codec) has MSE to x0 weighted by `sample_loss_weight` |
 | `base` | `pair.base`                            | both VAEs, text, geometry       | the same on the albedo latent alone |
 
@@ -204,9 +205,9 @@ class AlbedoVAEObjective(nn.Module):
         super().__init__()
         self.vae = vae
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor):
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, eps: torch.Tensor, target: torch.Tensor | None = None):
         posterior, recon = _reconstruct(self.vae, x, eps)
-        out = albedo_vae_loss(recon, x, mask, posterior)
+        out = albedo_vae_loss(recon, x if target is None else target, mask, posterior)
         return out.loss, {"albedo": out.albedo.detach(), "kl": out.kl.detach()}
 
 
@@ -320,7 +321,8 @@ def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tenso
 @torch.no_grad()
 def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodings=None) -> dict:
     """A collated batch (data.collate) -> the objective's keyword inputs, on `device`.
-    encodings: the stage's cache.FrozenEncodings (None: encode everything afresh)."""
+    encodings: the stage's cache.FrozenEncodings (None: encode everything afresh). An albedo_vae
+    batch with "albedo_target" (a `bleed_target` stage's, data.GIMDataset) reconstructs toward it."""
     enc = encodings or FrozenEncodings(models.text, models.vaes)
 
     def on_device(x: torch.Tensor) -> torch.Tensor:  # non-blocking from pinned batches (data.micro_batches)
@@ -334,7 +336,10 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
         return {"x": x, "eps": eps}
     if kind == "albedo_vae":
         (eps,) = _noise(seeds, [latent_shape(models.albedo_vae, res)], device)
-        return {"x": on_device(batch["albedo"]), "mask": on_device(batch["geometry"][:, -1:]), "eps": eps}
+        out = {"x": on_device(batch["albedo"]), "mask": on_device(batch["geometry"][:, -1:]), "eps": eps}
+        if "albedo_target" in batch:
+            out["target"] = on_device(batch["albedo_target"])
+        return out
     ctx = on_device(batch["context"]) if "context" in batch else enc.context(batch["caption"])
     keys = list(zip(batch["index"], batch["rotation"])) if "index" in batch else None  # cache keys (data.collate)
 
