@@ -403,7 +403,8 @@ def card_document(objects: list[TrainingObject], index: dict, name: str, descrip
     defaults and training summary (from its index `index`), and `describe_training`."""
     described = describe_training(objects, palette, order)
     trained = index.get("training", {})
-    described["training"].update({k: trained[k] for k in ("stages", "total_steps", "seed") if k in trained})
+    described["training"].update({k: trained[k] for k in ("stages", "total_steps", "seed", "start_bundle_training")
+                                  if k in trained})
     defaults = index.get("defaults", {})
     return {"format": FORMAT, "format_version": FORMAT_VERSION, "name": name, "description": description,
             "documentation": documentation, "resolution": defaults.get("resolution"), "defaults": defaults,
@@ -416,7 +417,13 @@ def card_document(objects: list[TrainingObject], index: dict, name: str, descrip
 def card_lines(card: dict) -> list[str]:
     """A card's JSON (`ModelCard.to_json()`) -> the lines `gimdiff info` prints under it."""
     t = card.get("training", {})
-    steps = f"; {len(t['stages'])} stages, {t['total_steps']} steps" if "stages" in t and "total_steps" in t else ""
+    runs = [t]  # a fine-tune's summary holds its start bundle's, and so on down to the first run
+    while isinstance(runs[-1].get("start_bundle_training"), dict):
+        runs.append(runs[-1]["start_bundle_training"])
+    steps = ""
+    if all("stages" in r and "total_steps" in r for r in runs):
+        steps = (f"; {sum(len(r['stages']) for r in runs)} stages, {sum(r['total_steps'] for r in runs)} steps"
+                 + (f" in {len(runs)} runs" if len(runs) > 1 else ""))
     lines = [f"name: {card.get('name', '')}", f"description: {card.get('description', '')}",
              f"resolution: {card.get('resolution')} px",
              "defaults: " + ", ".join(f"{k} {v}" for k, v in card.get("defaults", {}).items()),

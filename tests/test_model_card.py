@@ -258,3 +258,14 @@ def test_generate_warns_in_one_line_for_a_prompt_it_does_not_know(tmp_path):
     assert (tmp_path / "d.glb").is_file()
     known = CliRunner().invoke(main, ["generate", "a red wooden chair", "-o", str(tmp_path / "c.glb"), "--steps", "2"])
     assert known.exit_code == 0 and "unlike anything" not in known.stderr
+
+
+def test_card_lines_count_the_stages_of_every_run_a_fine_tune_came_from():
+    from gimdiff_cli.model_card import card_lines
+
+    first = {"stages": [{"kind": "pair"}] * 5, "total_steps": 19100, "seed": 0}
+    tuned = {"objects": 12, "captions": 40, "distinct_captions": 30, "stages": [{"kind": "albedo_vae"}],
+             "total_steps": 3000, "start_bundle_training": first}
+    assert any(line.endswith("; 6 stages, 22100 steps in 2 runs") for line in card_lines({"training": tuned}))
+    one = {**first, "objects": 12, "captions": 40, "distinct_captions": 30}
+    assert any(line.endswith("; 5 stages, 19100 steps") for line in card_lines({"training": one}))

@@ -463,6 +463,12 @@ def test_a_decoder_only_stage_added_after_the_pair_keeps_the_latents(tmp_path, s
     c = bled.albedo_vae.state_dict()
     assert all(torch.equal(a[k], c[k]) for k in kept) and any(not torch.equal(b[k], c[k]) for k in moved)
     assert bled.index["training"]["stages"][-1] == {**after.index["training"]["stages"][-1], "bleed_target": True}
+    # A run that starts from a trained bundle records that bundle's training under its own.
+    cfg = config_from_dict({**d, "base": {**d["base"], "path": str(tmp_path / "run" / "model")},
+                            "stages": [{**d["stages"][-1], "steps": 1}]})
+    tuned = load_bundle(train(cfg, tmp_path / "tuned"))
+    assert tuned.index["training"]["start_bundle_training"] == bled.index["training"]
+    assert [s["steps"] for s in tuned.index["training"]["stages"]] == [1]
     with pytest.raises(ValueError, match="bleed_target: for albedo_vae stages only"):
         config_from_dict({**d, "stages": [{**d["stages"][3], "bleed_target": True}]})
 

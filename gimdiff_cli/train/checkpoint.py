@@ -143,7 +143,7 @@ def set_rng_state(state: dict) -> None:
 def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
     """The trained model as a bundle that `gimdiff generate --model` reads: the start bundle's
     settings with "trained": true, the default resolution the pair last trained at, and a
-    "training" summary. `models` is a stages.Models; `stages_cfg` the config's stages."""
+    "training" summary (holding the start bundle's own as "start_bundle_training", if it has one). `models` is a stages.Models; `stages_cfg` the config's stages."""
     from gimdiff_cli.bundle_index import bundle_settings
     from gimdiff_cli.models.bundle import save_bundle
 
@@ -152,8 +152,11 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
     pair_stages = [s for s in stages_cfg if s.kind == "pair"]
     if pair_stages:
         defaults["resolution"] = pair_stages[-1].resolution
+    # A start bundle that was itself trained keeps its history: a fine-tune's summary says what it
+    # was fine-tuned from, down to the first run.
+    earlier = {"start_bundle_training": keep["training"]} if "training" in keep else {}
     settings = {**keep, "defaults": defaults, "trained": True,
-                "training": {"start_bundle": str(models.bundle), "seed": seed,
+                "training": {"start_bundle": str(models.bundle), **earlier, "seed": seed,
                              "total_steps": sum(s.steps for s in stages_cfg),
                              "stages": [{"kind": s.kind, "resolution": s.resolution, "steps": s.steps,
                                          "batch_size": s.batch_size,
