@@ -157,3 +157,12 @@ def test_extract_mesh_smooth_option():
     assert raw.num_faces == smooth.num_faces and raw.num_vertices == smooth.num_vertices
     assert not np.array_equal(raw.parts[0].vertices, smooth.parts[0].vertices)
     assert np.array_equal(raw.parts[0].uv, smooth.parts[0].uv)
+    # The crease test reaches the smoother: without it (180) a fold rounds, with the default it stays.
+    fold = replace(gim, xyz=fold_xyz().astype(np.float32)[:24, 12:36], mask=np.ones((24, 24), bool),
+                   chart=np.zeros((24, 24), np.int32))
+    off = []  # each vertex's distance to the fold's two half-planes, x <= 0 = y and x = 0 <= y
+    for angle in (45, 180):
+        x, y = extract_mesh(fold, smooth=2, smooth_crease_angle=angle).parts[0].vertices[:, :2].T
+        corner = np.hypot(x, y)
+        off.append(np.minimum(np.where(x <= 0, abs(y), corner), np.where(y >= 0, abs(x), corner)).max() / S)
+    assert off[0] < 0.1 < 0.3 < off[1], off

@@ -54,6 +54,7 @@ import numpy as np
 
 from gimdiff_cli.mesh.normals import DEGENERATE_HEIGHT
 from gimdiff_cli.mesh.parts import MeshPart, MeshParts, label_mask_components
+from gimdiff_cli.mesh.smooth import DEFAULT_CREASE_ANGLE as DEFAULT_SMOOTH_CREASE_ANGLE
 from gimdiff_cli.mesh.smooth import DEFAULT_RADIUS as DEFAULT_SMOOTH_RADIUS
 from gimdiff_cli.mesh.spacing import compact_labels, reference_spacing
 from gimdiff_cli.mesh.texture import bleed_texture
@@ -329,7 +330,8 @@ def _split_parts(xyz, labels, num_labels, faces_px, face_label, used):
 def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: bool = False,
                  crease_angle: float | None = None, max_faces: int | None = None, smooth: int = 0,
                  max_edge_ratio: float = DEFAULT_MAX_EDGE_RATIO, diagonal: str = DEFAULT_DIAGONAL,
-                 smooth_radius: int = DEFAULT_SMOOTH_RADIUS) -> MeshParts:
+                 smooth_radius: int = DEFAULT_SMOOTH_RADIUS,
+                 smooth_crease_angle: float = DEFAULT_SMOOTH_CREASE_ANGLE) -> MeshParts:
     """A GeometryImage -> its textured mesh: one part per chart (or one merged part), UVs at pixel
     centres, the albedo bled into the background so that filtering never samples it, smooth
     vertex normals unless `normals` is False (hard edges split off beyond `crease_angle` degrees),
@@ -337,13 +339,15 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
     and at most `max_faces` faces when given (mesh/decimate.py; before the zipper, and again after
     it where its fans went over the budget). `smooth` > 0 first smooths the positions within
     each chart for that many iterations (mesh/smooth.py) in windows of (2 `smooth_radius` + 1)^2
-    pixels; `max_edge_ratio` is the jump guard
+    pixels, neighbours across a crease sharper than `smooth_crease_angle` degrees not counting
+    (180: no crease test); `max_edge_ratio` is the jump guard
     (0 = off) and `diagonal` the split rule of full 2x2 blocks (triangulate_gim)."""
     xyz = gim.xyz
     if smooth > 0:
         from gimdiff_cli.mesh.smooth import smooth_positions
 
-        xyz = smooth_positions(xyz, gim.mask, gim.chart, iterations=smooth, radius=smooth_radius)
+        xyz = smooth_positions(xyz, gim.mask, gim.chart, iterations=smooth, radius=smooth_radius,
+                               crease_angle=smooth_crease_angle)
     parts, _ = triangulate_gim(xyz, gim.mask, gim.chart, max_edge_ratio=max_edge_ratio, diagonal=diagonal)
     mesh = MeshParts(parts=parts, texture=bleed_texture(gim.albedo, gim.mask))
     if max_faces is not None:
