@@ -2,7 +2,7 @@
 #
 #   python -m gimdiff_cli.train.default_data runs/default --layout slots
 #                                                               # synth -> convert (256 px) -> slot layouts at 64 px -> tiny SD-shaped base
-#   gimdiff train configs/default.yaml -o runs/default/run     # the six stages below (3 h 40 min to 4 h 25 min, 2 cores)
+#   gimdiff train configs/default.yaml -o runs/default/run     # the seven stages below (about 4 h to 4 h 50 min, 2 cores)
 #   python -m gimdiff_cli.models.default runs/default/run/model --steps 20 --guidance 3 --geometry-guidance 2 \
 #       --smooth 2 --smooth-radius 4                           # -> gimdiff_cli/assets/default_model
 #
@@ -40,6 +40,10 @@ stages:
   # The albedo VAE's decoder alone, last (its encoder and so every latent the base and pair learned
   # stay as they are): 10 minutes that take its training L1 0.107 -> 0.082.
   - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 1500, lr: 5.0e-4, warmup: 50, lr_schedule: cosine, decoder_only: true}
+  # Again, longer, toward bled targets (session 14; configs/default_albedo_decoder.yaml ran it on its
+  # own): the decoder is no longer asked for chart edges that no exported texture shows; 20 minutes
+  # that take the references' round trip 7.80 -> 6.18/255 per object (borders 11.0 -> 5.9).
+  - {kind: albedo_vae, resolution: 64, batch_size: 16, steps: 4000, lr: 5.0e-4, warmup: 50, lr_schedule: cosine, decoder_only: true, bleed_target: true}
 
 precision: fp32                   # bf16 autocast was slower than fp32 for small UNets on this CPU
 ema: {enabled: true, decay: 0.999}

@@ -77,6 +77,14 @@ def test_tiny_config_has_every_stage_and_reads_back():
     assert config_from_dict(cfg.to_dict()) == cfg
 
 
+@pytest.mark.parametrize("name", ["default.yaml", "default_albedo_decoder.yaml"])
+def test_the_default_model_configs_read_back(name):
+    cfg = load_config(REPO / "configs" / name)
+    last = cfg.stages[-1]  # both end in the albedo decoder's fine-tune toward bled targets
+    assert (last.kind, last.decoder_only, last.bleed_target, last.steps) == ("albedo_vae", True, True, 4000)
+    assert cfg.base.path.endswith("default_model/torch") == (name == "default_albedo_decoder.yaml")
+
+
 def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     good = "data: {path: d}\nbase: {path: b}\n"

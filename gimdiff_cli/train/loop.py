@@ -342,7 +342,9 @@ def resolved_precision(cfg: TrainConfig, device: torch.device) -> str:
 def make_optimizer(params: list[torch.nn.Parameter], stage: StageConfig, zero: bool) -> torch.optim.Optimizer:
     """AdamW; with `zero` (several processes) sharded over the ranks (ZeroRedundancyOptimizer: each
     holds the moments of 1/world of the parameters, docs/training.md "Memory")."""
-    kwargs = dict(lr=stage.lr, betas=(0.9, 0.999), weight_decay=stage.weight_decay)
+    # fused: one kernel for every parameter's update instead of a loop of small ops per tensor: on
+    # the CPU a pair step of the default model spends 61 -> 17 ms in AdamW (docs/benchmarks.md).
+    kwargs = dict(lr=stage.lr, betas=(0.9, 0.999), weight_decay=stage.weight_decay, fused=True)
     if not zero:
         return torch.optim.AdamW(params, **kwargs)
     from torch.distributed.optim import ZeroRedundancyOptimizer
