@@ -143,7 +143,8 @@ def set_rng_state(state: dict) -> None:
 def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
     """The trained model as a bundle that `gimdiff generate --model` reads: the start bundle's
     settings with "trained": true, the default resolution the pair last trained at, and a
-    "training" summary (holding the start bundle's own as "start_bundle_training", if it has one). `models` is a stages.Models; `stages_cfg` the config's stages."""
+    "training" summary (holding the start bundle's own as "start_bundle_training", if it has
+    one). `models` is a stages.Models; `stages_cfg` the config's stages."""
     from gimdiff_cli.bundle_index import bundle_settings
     from gimdiff_cli.models.bundle import save_bundle
 

@@ -123,7 +123,7 @@ def unrotated_arrays(path: Path, resolution: int, azimuth: str,
 
     albedo_background: "black" keeps the atlas as stored (converted atlases are black outside the
     charts); "bleed" sets every pixel outside the mask to the colour of its nearest chart pixel, at
-    the training resolution (mesh.texture.bleed_texture). Exported textures are bled anyway, so the
+    the training resolution (`bled`). Exported textures are bled anyway, so the
     background is never seen; bled, it has no edges for an albedo VAE to spend its latents on
     (benchmarks/albedo_background.py)."""
     if albedo_background not in ALBEDO_BACKGROUNDS:

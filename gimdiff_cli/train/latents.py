@@ -104,7 +104,8 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
 
     resolution: training size in pixels (GIMs of another size are resampled as training does);
     rotations: degrees, each of 0/90/180/270; shard: (I, N), this call encodes the chunks c with
-    c mod N == I; albedo_background: "black" or "bleed", as the run's data.albedo_background; progress: called with (chunks done, chunks of this shard) after each chunk.
+    c mod N == I; albedo_background: "black" or "bleed", as the run's data.albedo_background;
+    progress: called with (chunks done, chunks of this shard) after each chunk.
     """
     import torch
     from safetensors.torch import save
@@ -145,7 +146,7 @@ def precompute(bundle: str | os.PathLike, data: str | os.PathLike, out: str | os
     out.mkdir(parents=True, exist_ok=True)
     existing = out / INDEX
     if existing.is_file():
-        old = _read_header(out)
+        old = {"albedo_background": "black", **_read_header(out)}  # stores made before the option were black
         if {k: v for k, v in old.items() if k != "bundle"} != {k: v for k, v in header.items() if k != "bundle"}:
             raise InputError(f"{existing}: made with other settings, VAEs or data; choose another -o")
     else:  # every shard writes the same bytes: a race between shards is harmless
