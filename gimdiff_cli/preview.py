@@ -37,5 +37,12 @@ def gim_figure(gim: GeometryImage, size: int = 384, explode: float = 0.0, mesh=N
     if not mesh.parts:
         from PIL import Image
 
-        return np.asarray(Image.fromarray(gim.albedo).resize((size, size), Image.NEAREST))
-    return figure_row(gim.albedo, soup_from_mesh_parts(mesh), size, explode=explode)
+        return np.asarray(Image.fromarray(atlas_image(gim)).resize((size, size), Image.NEAREST))
+    return figure_row(atlas_image(gim), soup_from_mesh_parts(mesh), size, explode=explode)
+
+
+def atlas_image(gim: GeometryImage) -> np.ndarray:
+    """(H, W, 3) uint8: the albedo inside the charts, black outside. What a generated atlas holds
+    outside them is whatever the decoder paints (the default model's is trained to bleed the charts
+    outward), never part of the object: the figure shows the charts as the mask cuts them."""
+    return np.where(gim.mask[..., None], gim.albedo, 0).astype(np.uint8)

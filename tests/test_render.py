@@ -506,3 +506,19 @@ def test_usage_errors(tmp_path):
     out = run(tmp_path / "missing.glb", "-o", tmp_path / "g.png")
     assert out.returncode == 2 and "missing.glb" in out.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_a_gims_figure_shows_its_atlas_as_the_mask_cuts_it():
+    from dataclasses import replace
+
+    from conftest import grid_gim
+    from gimdiff_cli.preview import gim_figure
+
+    gim = grid_gim(12, 12, chart_cols=2, gap=2)
+    painted = replace(gim, albedo=np.full_like(gim.albedo, 200))  # a decoder's paint outside the charts too
+    row = gim_figure(painted, size=24)
+    atlas = row[:, :24]
+    inside = np.repeat(np.repeat(gim.mask, 2, 0), 2, 1)
+    assert (atlas[inside] == 200).all() and (atlas[~inside] == 0).all()
+    empty = replace(painted, mask=np.zeros_like(gim.mask), chart=np.full_like(gim.chart, -1))
+    assert (gim_figure(empty, size=24) == 0).all(), "no surface: the atlas alone, all background"
