@@ -58,6 +58,14 @@ def load_atlases(paths, albedo_background: str = "black") -> tuple[np.ndarray, n
     return np.stack([a for _, a in arrays]), np.stack([g[-1] for g, _ in arrays]) > 0
 
 
+def bleed_all(albedo: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, 3, H, W) albedo and (N, H, W) bool mask -> each albedo bled (train.data.bled): what
+    `load_atlases(..., "bleed")` reads, from arrays already read."""
+    from gimdiff_cli.train.data import bled
+
+    return np.stack([bled(np.where(m, 1.0, -1.0)[None], a) for a, m in zip(albedo, mask)])
+
+
 def round_trip_error(vae, albedo: np.ndarray) -> np.ndarray:
     """(N, 3, H, W) albedo through `vae` (posterior mean) -> (N, H, W) absolute error in /255, channel mean."""
     import torch
@@ -72,12 +80,10 @@ def per_object(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.array([e[m].mean() for e, m in zip(err, mask)])
 
 
-def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
-    """One bundle's round trip of the (N, 3, H, W) albedos -> the numbers of the table."""
-    from gimdiff_cli.models.bundle import load_bundle
-
-    vae = load_bundle(bundle_path).albedo_vae.float()
-    vae.eval()
+def summarise(vae, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
+    """One VAE's round trip of the (N, 3, H, W) albedos (mask (N, H, W), one category name an
+    albedo) -> the numbers of the table: per object (averaged per category, then over categories),
+    pooled over chart pixels, per pixel kind, and each kind's share of the chart pixels."""
     err = round_trip_error(vae, albedo)
     objects = per_object(err, mask)
     by_category = [objects[[c == k for c in categories]].mean() for k in dict.fromkeys(categories)]
@@ -85,6 +91,34 @@ def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories:
     return {"per_object": float(np.mean(by_category)), "pooled": float(err[mask].mean()),
             **{k: float(err[sel].mean()) for k, sel in kinds.items()},
             "share": {k: float(sel.sum() / mask.sum()) for k, sel in kinds.items()}}
+
+
+def measure(bundle_path: Path, albedo: np.ndarray, mask: np.ndarray, categories: list[str]) -> dict:
+    """`summarise` for the albedo VAE of the torch bundle at `bundle_path`."""
+    from gimdiff_cli.models.bundle import load_bundle
+
+    vae = load_bundle(bundle_path).albedo_vae.float()
+    vae.eval()
+    return summarise(vae, albedo, mask, categories)
+
+
+def references(work: Path | None, templates: Path, per_category: int,
+               albedo_background: str = "black") -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """shape_quality's reported references (synth seed REF_SEED, `per_category` a category, cached
+    in `work`, or made in a temporary folder) laid out in the slot `templates` -> (albedo (N, 3,
+    64, 64), mask (N, 64, 64) bool, category of each), read as training reads them
+    (`albedo_background`)."""
+    from shape_quality import REF_SEED, slotted_set
+
+    from gimdiff_cli.synth.categories import CATEGORIES
+
+    with tempfile.TemporaryDirectory(prefix="albedo_roundtrip.") as tmp:
+        folder = work or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        sets = slotted_set(folder, REF_SEED, list(CATEGORIES), per_category, 64, templates)
+        items = [(c, npz) for c, pairs in sets.items() for _, npz in pairs]
+        albedo, mask = load_atlases([npz for _, npz in items], albedo_background)
+    return albedo, mask, [c for c, _ in items]
 
 
 def main() -> None:
@@ -99,32 +133,22 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
-    from shape_quality import REF_SEED, slotted_set
-
     from gimdiff_cli.model_card import read_card, slot_templates
-    from gimdiff_cli.synth.categories import CATEGORIES
 
     templates = args.slots or slot_templates(read_card(args.bundles[0]))
     if templates is None:
         sys.exit(f"{args.bundles[0]}: no model card names slot templates: pass --slots")
-    tmp = None if args.work else tempfile.TemporaryDirectory(prefix="albedo_roundtrip.")
-    work = args.work or Path(tmp.name)
-    work.mkdir(parents=True, exist_ok=True)
-    sets = slotted_set(work, REF_SEED, list(CATEGORIES), args.per_category, 64, templates)
-    items = [(c, npz) for c, pairs in sets.items() for _, npz in pairs]
-    albedo, mask = load_atlases([npz for _, npz in items], args.background)
-    rows, doc = [], {"machine": machine(), "objects": len(items), "background": args.background, "bundles": {}}
+    albedo, mask, categories = references(args.work, templates, args.per_category, args.background)
+    rows, doc = [], {"machine": machine(), "objects": len(categories), "background": args.background, "bundles": {}}
     for path in args.bundles:
-        r = measure(path, albedo, mask, [c for c, _ in items])
+        r = measure(path, albedo, mask, categories)
         doc["bundles"][str(path)] = r
         rows.append([str(path), f"{r['per_object']:.2f}", f"{r['pooled']:.2f}",
                      *(f"{r[k]:.1f} ({100 * r['share'][k]:.0f} %)" for k in ("border", "pattern", "flat"))])
-    print(f"albedo VAE round trip, /255 inside the mask ({len(items)} references; {doc['machine']})\n")
+    print(f"albedo VAE round trip, /255 inside the mask ({len(categories)} references; {doc['machine']})\n")
     print(table(["bundle", "per object", "pooled", "border (share)", "pattern (share)", "flat (share)"], rows))
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1))
-    if tmp:
-        tmp.cleanup()
 
 
 if __name__ == "__main__":
