@@ -305,6 +305,18 @@ def num(x: float, digits: int = 2) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
 
+COMPONENT_TOLERANCE = 0.1  # issue 14: a category's mean mask components within 10 % of the references'
+
+
+def components_within(results: dict) -> dict[str, int]:
+    """Per set ("samples", "floor"), how many categories' mean mask components lie within
+    COMPONENT_TOLERANCE of their references' mean. The floor's count is what a perfect model of the
+    training data scores at this sample size: two sets of fresh objects differ by that much."""
+    return {name: sum(abs(r[name]["components"] / r["references"]["components"] - 1) <= COMPONENT_TOLERANCE
+                      for r in results.values() if r["references"]["components"] > 0)
+            for name in ("samples", "floor")}
+
+
 HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "spread", "speck share", "long-face share", "face angle (deg)", "mask components"]
 
 
@@ -462,6 +474,9 @@ def main() -> None:
     for c in categories:
         print(f"### {c}\n\n{table(HEADER, rows_for(results[c]))}\n")
     print(f"### overall (mean over {len(categories)} categories)\n\n{table(HEADER, rows_for(overall))}\n")
+    within = components_within(results)
+    print(f"mask components within {100 * COMPONENT_TOLERANCE:.0f} % of the references': samples in {within['samples']} "
+          f"of {len(categories)} categories, floor in {within['floor']}\n")
     if rt is not None:
         print(f"### round trip ({rt_model}, the references' GIMs at {resolution} px)\n")
         print(table(["category", "position error (spacings)", "mask IoU", "face angle rt / gt (deg)",
@@ -479,7 +494,7 @@ def main() -> None:
                "per_category": n, "points": args.points, "generation": gen, "extract": settings,
                "chart_gap": args.chart_gap, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
                "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
-               "categories": results, "overall": overall, "roundtrip": rt, "seconds": timing, "objects": per_object}
+               "categories": results, "overall": overall, "components_within": within, "roundtrip": rt, "seconds": timing, "objects": per_object}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
         print(f"json: {args.json}")
