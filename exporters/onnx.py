@@ -16,6 +16,7 @@
 | `sample_geometry`       | (B, C_g, h, w)                | float32/16     |
 | `timestep`              | (B,)                          | int64          |
 | `encoder_hidden_states` | (B, 77, D)                    | float32/16     |
+| `geometry_condition`    | (B, C_g, h, w), self-conditioned pairs only (models/pair.py) | float32/16 |
 | `pred_albedo`, `pred_geometry` | like the samples       | float32/16     |
 
 B, h and w are dynamic; h and w must be multiples of `latent_multiple` (2 ** the UNet's number of
@@ -51,6 +52,7 @@ EXTERNAL_DATA_THRESHOLD = 1536 * 2**20  # 1.5 GiB of weights: below the 2 GiB pr
 TOLERANCE = {"float32": 1e-3, "float16": 5e-2}  # max abs error / max(1, max |reference|) that passes the check
 TEXT_INPUTS, TEXT_OUTPUTS = ("input_ids",), ("last_hidden_state",)
 PAIR_INPUTS = ("sample_albedo", "sample_geometry", "timestep", "encoder_hidden_states")
+SELF_CONDITION_INPUT = "geometry_condition"  # a self-conditioned pair's fifth input (models/pair.py)
 PAIR_OUTPUTS = ("pred_albedo", "pred_geometry")
 DECODER_INPUTS, DECODER_OUTPUTS = ("latent",), ("image",)
 # Prompts the export checks the tokenizer with against transformers' CLIPTokenizer.
@@ -198,8 +200,9 @@ def _wrappers():
             super().__init__()
             self.pair = pair
 
-        def forward(self, sample_albedo, sample_geometry, timestep, encoder_hidden_states):
-            return self.pair(sample_albedo, sample_geometry, timestep, encoder_hidden_states)
+        def forward(self, sample_albedo, sample_geometry, timestep, encoder_hidden_states, geometry_condition=None):
+            extra = {} if geometry_condition is None else {"geometry_condition": geometry_condition}
+            return self.pair(sample_albedo, sample_geometry, timestep, encoder_hidden_states, **extra)
 
     class DecoderGraph(torch.nn.Module):
         """latent -> image with the latent normalisation undone in the graph, as TorchBackend.decode."""
@@ -374,20 +377,26 @@ def export_onnx(bundle: str | os.PathLike, out: str | os.PathLike, *, fp16: bool
                 "float32")
 
         # the pair, as one graph
+        self_conditioned = bool(src.pair.geometry_self_condition)
+        pair_inputs = PAIR_INPUTS + ((SELF_CONDITION_INPUT,) if self_conditioned else ())
+
         def pair_case(b, size):
-            return {"sample_albedo": rng.standard_normal((b, ca, size, size), dtype=np.float32),
+            case = {"sample_albedo": rng.standard_normal((b, ca, size, size), dtype=np.float32),
                     "sample_geometry": rng.standard_normal((b, cg, size, size), dtype=np.float32),
                     "timestep": rng.integers(0, 1000, (b,), dtype=np.int64),
                     "encoder_hidden_states": rng.standard_normal((b, tokens, width), dtype=np.float32)}
+            if self_conditioned:
+                case[SELF_CONDITION_INPUT] = rng.standard_normal((b, cg, size, size), dtype=np.float32)
+            return case
 
         tdt = torch.float16 if fp16 else torch.float32
         trace = {k: torch.from_numpy(v).to(tdt) if v.dtype.kind == "f" else torch.from_numpy(v)
                  for k, v in pair_case(2, latent).items()}
         spatial = {0: "batch", 2: "height", 3: "width"}
-        axes = {**_dynamic(PAIR_INPUTS[:2] + PAIR_OUTPUTS, spatial), "timestep": {0: "batch"},
+        axes = {**_dynamic(PAIR_INPUTS[:2] + PAIR_OUTPUTS + pair_inputs[4:], spatial), "timestep": {0: "batch"},
                 "encoder_hidden_states": {0: "batch"}}
         run("pair", PairGraph(half(src.pair)), PairGraph(src.pair), tuple(trace.values()), "pair/model.onnx",
-            PAIR_INPUTS, PAIR_OUTPUTS, axes, [pair_case(2, latent), pair_case(3, small)], dtype)
+            pair_inputs, PAIR_OUTPUTS, axes, [pair_case(2, latent), pair_case(3, small)], dtype)
 
         # the two decoders, latent normalisation included
         # The geometry decoder stays float32 under --fp16: float16 rounds model-space positions by

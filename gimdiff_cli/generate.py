@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from gimdiff_cli.gim import GeometryImage, from_model_space
-from gimdiff_cli.sampling import SAMPLERS, guided, sampling_schedule, with_geometry_prediction
+from gimdiff_cli.sampling import SAMPLERS, guided, sampling_schedule, with_geometry_prediction, with_self_condition
 from gimdiff_cli.sampling.guidance import _cat
 
 MASK_THRESHOLD = 0.0  # the mask channel is trained towards +1 inside charts and -1 outside
@@ -98,8 +98,10 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     channels = backend.albedo_channels + backend.geometry_channels
     x = _concat([backend.initial_noise((n, channels, resolution // factor, resolution // factor), p.seed)
                  for p in items])
-    # A patch-codec geometry stream predicts x0; the sampler and guidance see the schedule's type.
-    pair = with_geometry_prediction(backend.pair, schedule, backend.albedo_channels,
+    # A self-conditioned pair reads its previous geometry prediction (each sampling run from zeros);
+    # a patch-codec geometry stream predicts x0; the sampler and guidance see the schedule's type.
+    network = with_self_condition(backend.pair, backend.albedo_channels) if backend.self_conditioned else backend.pair
+    pair = with_geometry_prediction(network, schedule, backend.albedo_channels,
                                     backend.settings.get("latents", {}).get("geometry_prediction"))
     model = guided(pair, uncond_cond=context, scale=scale, geometry_scale=geometry_scale,
                    rescale=rescale, split=backend.albedo_channels)

@@ -20,14 +20,18 @@ from gimdiff_cli.cli._output import message, written
 @click.option("--geometry-scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="patch only: multiply the patches by this before diffusion (lower: the layout is decided over "
                    "more sampling steps; docs/training.md).")
+@click.option("--geometry-self-condition", is_flag=True,
+              help="patch only: the geometry branch also reads its own previous x0 estimate (self-conditioning; "
+                   "docs/training.md).")
 def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int, geometry_encoding: str,
-               geometry_scale: float) -> None:
+               geometry_scale: float, geometry_self_condition: bool) -> None:
     """Pair the base's frozen UNet with a fresh geometry clone, a fresh geometry VAE and zero
     exchange layers, ready for `gimdiff train`."""
     from gimdiff_cli.models.init_model import init_model as build
 
     path, warnings = build(base, output, geometry_cross_attention=geometry_cross_attention, seed=seed,
-                           geometry_encoding=geometry_encoding, geometry_scale=geometry_scale)
+                           geometry_encoding=geometry_encoding, geometry_scale=geometry_scale,
+                           geometry_self_condition=geometry_self_condition)
     for w in warnings:
         message(f"warning: {base}: {w}")
     import json

@@ -56,7 +56,8 @@ GEOMETRY_ENCODINGS = ("vae", "patch")
 
 def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_channels: int = 4,
                geometry_cross_attention: bool = False, seed: int = 0,
-               geometry_encoding: str = "vae", geometry_scale: float = 1.0) -> tuple[Path, list[str]]:
+               geometry_encoding: str = "vae", geometry_scale: float = 1.0,
+               geometry_self_condition: bool = False) -> tuple[Path, list[str]]:
     """Build and save the bundle; returns (bundle path, warnings).
 
     geometry_encoding: "vae" (the paper's: a fresh geometry VAE shaped like the base's, trained by
@@ -64,13 +65,17 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     "patch" (models/patch_codec.py: lossless space-to-depth patches of the base VAE's factor,
     latent_channels ignored, the geometry UNet predicting the clean sample).
     geometry_scale: the patch codec's scaling_factor (patch values x scale before diffusion; 1 keeps
-    them in [-1, 1]); a geometry VAE measures its own scale when trained."""
+    them in [-1, 1]); a geometry VAE measures its own scale when trained.
+    geometry_self_condition: the geometry branch also reads its previous x0 estimate (models/pair.py;
+    patch only: the branch that predicts x0)."""
     if geometry_encoding not in GEOMETRY_ENCODINGS:
         raise InputError(f"geometry encoding {geometry_encoding!r}: want one of {', '.join(GEOMETRY_ENCODINGS)}")
     if not geometry_scale > 0:
         raise InputError(f"geometry scale {geometry_scale}: want a positive number")
     if geometry_scale != 1.0 and geometry_encoding != "patch":
         raise InputError("a geometry scale is for the patch encoding only (a geometry VAE measures its own)")
+    if geometry_self_condition and geometry_encoding != "patch":
+        raise InputError("geometry self-conditioning is for the patch encoding only (its branch predicts x0)")
     import torch
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -107,7 +112,8 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
                                          latent_channels=latent_channels)
     latent_channels = int(geometry_vae.config.latent_channels)
     pair = CollaborativeUNet.from_base(base, geometry_channels=latent_channels,
-                                       geometry_cross_attention=geometry_cross_attention)
+                                       geometry_cross_attention=geometry_cross_attention,
+                                       geometry_self_condition=geometry_self_condition)
     sample = int(base.config.sample_size)
     settings = {
         "source": {"base": str(sd_dir)},

@@ -12,12 +12,20 @@ after self-attention (method notes, section 1):
 |-------------------------|--------------------------------|------------------------------------------|
 | `sample_albedo`         | (B, base in_channels, h, w)    | noisy SD-VAE latents of the albedo atlas |
 | `sample_geometry`       | (B, geometry_channels, h, w)   | noisy geometry-VAE latents (same h, w)   |
+| `geometry_condition`    | (B, geometry_channels, h, w)   | self-conditioned pairs only: the branch's previous x0 estimate, or zeros (None) |
 | `timestep`              | scalar or (B,)                 | shared by both branches                  |
 | `encoder_hidden_states` | (B, tokens, cross_attention_dim) | text context; reaches the base only    |
 | `added_cond_kwargs`     | {"image_embeds": [(B, n, d)]}  | IP-Adapter image embeds (base only)      |
 
 With zero exchange weights (the initial state) the base output equals `base(...).sample` exactly and
 the geometry output depends on the geometry input alone.
+
+**Self-conditioning** (`geometry_self_condition`, Chen et al. 2022, "Analog Bits", section 3.2):
+the geometry branch also reads its own previous estimate of the clean sample, concatenated to its
+noisy input (conv_in takes 2 x geometry_channels). Training feeds it zeros, or for a random half
+of the samples the branch's own x0 from a first, gradient-free pass (train/stages.py); sampling
+feeds each step the previous step's prediction (sampling/streams.py `with_self_condition`). For
+x0-predicting (patch) branches, whose output is that estimate.
 """
 
 from __future__ import annotations
@@ -62,11 +70,12 @@ def _plain(config: Any) -> dict:
     return json.loads(json.dumps(dict(config)))
 
 
-def geometry_config_from_base(base_config: Any, geometry_channels: int) -> dict:
-    """The geometry clone's UNet config: the base's, with geometry-latent in/out channels."""
+def geometry_config_from_base(base_config: Any, geometry_channels: int, self_condition: bool = False) -> dict:
+    """The geometry clone's UNet config: the base's, with geometry-latent in/out channels (twice as
+    many in with `self_condition`: the noisy latent and the previous x0 estimate)."""
     cfg = {k: v for k, v in _plain(base_config).items() if not k.startswith("_")}
-    cfg.update(in_channels=geometry_channels, out_channels=geometry_channels, encoder_hid_dim=None,
-               encoder_hid_dim_type=None)
+    cfg.update(in_channels=geometry_channels * (2 if self_condition else 1), out_channels=geometry_channels,
+               encoder_hid_dim=None, encoder_hid_dim_type=None)
     return cfg
 
 
@@ -94,17 +103,20 @@ class CollaborativeUNet(nn.Module):
         geometry_config: dict | None = None,
         gradient_checkpointing: bool = False,
         geometry_head: dict | None = None,
+        geometry_self_condition: bool = False,
     ):
         super().__init__()
         from diffusers import UNet2DConditionModel
 
         lockstep.check_supported(base, "base")
+        inputs = geometry_channels * (2 if geometry_self_condition else 1)
         if geometry_config is None:
-            geometry_config = geometry_config_from_base(base.config, geometry_channels)
-        elif geometry_config.get("in_channels") != geometry_channels:
+            geometry_config = geometry_config_from_base(base.config, geometry_channels, geometry_self_condition)
+        elif geometry_config.get("in_channels") != inputs or geometry_config.get("out_channels") != geometry_channels:
             raise ValueError(
-                f"geometry config has in_channels={geometry_config.get('in_channels')!r}, "
-                f"want geometry_channels={geometry_channels}"
+                f"geometry config has in_channels={geometry_config.get('in_channels')!r} and out_channels="
+                f"{geometry_config.get('out_channels')!r}, want {inputs} and {geometry_channels} (geometry_channels="
+                f"{geometry_channels}, self-conditioned: {bool(geometry_self_condition)})"
             )
         geometry = UNet2DConditionModel.from_config(geometry_config)
         lockstep.check_supported(geometry, "geometry")
@@ -118,6 +130,7 @@ class CollaborativeUNet(nn.Module):
         self.communication = nn.ModuleList(CommunicationLayer(blk.dim) for blk in lockstep.transformer_blocks(base))
         self.geometry_channels = int(geometry_channels)
         self.geometry_cross_attention = bool(geometry_cross_attention)
+        self.geometry_self_condition = bool(geometry_self_condition)
         self.gradient_checkpointing = bool(gradient_checkpointing)
         # New modules follow the base's device; their dtype stays float32 (trainable). `.to()` moves all.
         device = next(base.parameters()).device
@@ -158,7 +171,7 @@ class CollaborativeUNet(nn.Module):
         from diffusers import UNet2DConditionModel
 
         required = {"format", "base", "geometry", "geometry_channels", "geometry_cross_attention"}
-        unknown = set(config) - required - {"num_communication_layers", "geometry_head"}
+        unknown = set(config) - required - {"num_communication_layers", "geometry_head", "geometry_self_condition"}
         missing = required - set(config)
         if config.get("format") != CONFIG_FORMAT or unknown or missing:
             raise ValueError(
@@ -171,6 +184,7 @@ class CollaborativeUNet(nn.Module):
             geometry_cross_attention=config["geometry_cross_attention"],
             geometry_config=config["geometry"],
             geometry_head=config.get("geometry_head"),
+            geometry_self_condition=config.get("geometry_self_condition", False),
             **kwargs,
         )
         if len(pair.communication) != config.get("num_communication_layers", len(pair.communication)):
@@ -194,6 +208,7 @@ class CollaborativeUNet(nn.Module):
             "geometry_cross_attention": self.geometry_cross_attention,
             "num_communication_layers": len(self.communication),
             **({"geometry_head": self.geometry_head.config} if self.geometry_head is not None else {}),
+            **({"geometry_self_condition": True} if self.geometry_self_condition else {}),
         }
 
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -230,8 +245,15 @@ class CollaborativeUNet(nn.Module):
             h = unet.conv_act(unet.conv_norm_out(h))
         return unet.conv_out(h)
 
-    def _check_inputs(self, sample_albedo: torch.Tensor, sample_geometry: torch.Tensor) -> None:
-        want_b, want_g = self.base.config.in_channels, self.geometry.config.in_channels
+    def _check_inputs(self, sample_albedo: torch.Tensor, sample_geometry: torch.Tensor,
+                      geometry_condition: torch.Tensor | None) -> None:
+        want_b, want_g = self.base.config.in_channels, self.geometry_channels
+        if geometry_condition is not None:
+            if not self.geometry_self_condition:
+                raise ValueError("geometry_condition given, but this pair is not self-conditioned")
+            if tuple(geometry_condition.shape) != tuple(sample_geometry.shape):
+                raise ValueError(f"geometry_condition has shape {tuple(geometry_condition.shape)}, want "
+                                 f"sample_geometry's {tuple(sample_geometry.shape)}")
         if sample_albedo.ndim != 4 or sample_albedo.shape[1] != want_b:
             raise ValueError(f"sample_albedo has shape {tuple(sample_albedo.shape)}, want (B, {want_b}, H, W)")
         if sample_geometry.ndim != 4 or sample_geometry.shape[1] != want_g:
@@ -250,13 +272,16 @@ class CollaborativeUNet(nn.Module):
         encoder_hidden_states: torch.Tensor,
         added_cond_kwargs: dict[str, Any] | None = None,
         cross_attention_kwargs: dict[str, Any] | None = None,
+        geometry_condition: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One lock-step step of both UNets -> (pred_albedo, pred_geometry), each in its input's shape.
 
         Mirrors UNet2DConditionModel.forward (diffusers 0.43) for SD 1.x/2.x configs, per branch;
         `added_cond_kwargs["image_embeds"]` feeds the base's IP-Adapter processors only.
+        geometry_condition: a self-conditioned pair's previous x0 estimate, like sample_geometry;
+        None reads as zeros (the first step, and half of training).
         """
-        self._check_inputs(sample_albedo, sample_geometry)
+        self._check_inputs(sample_albedo, sample_geometry, geometry_condition)
         kwargs = dict(cross_attention_kwargs or {})
         if "gligen" in kwargs:
             raise ValueError("cross_attention_kwargs['gligen'] is not supported by CollaborativeUNet")
@@ -272,6 +297,9 @@ class CollaborativeUNet(nn.Module):
         noisy_geometry = sample_geometry  # what the pixel head sees, as the caller gave it
         if geo.config.center_input_sample:
             sample_geometry = 2 * sample_geometry - 1.0
+        if self.geometry_self_condition:
+            condition = torch.zeros_like(sample_geometry) if geometry_condition is None else geometry_condition
+            sample_geometry = torch.cat([sample_geometry, condition.to(sample_geometry.dtype)], dim=1)
 
         # 1. time (shared timestep, own embedding per branch); 1.5 contexts
         step = lockstep.Step(

@@ -11,7 +11,8 @@ A backend offers what `gimdiff_cli.generate` needs and nothing else:
 | `albedo_channels`, `geometry_channels`, `scale_factor` | latent layout and VAE factor  |
 | `device`                             | where it runs, in words, for the log                     |
 | `initial_noise(shape, seed)`         | -> N(0, I) state from runtime/noise.py: the same per seed on every device and backend |
-| `pair(x, t, context)`                | -> prediction, same shape as x (B, C_a + C_g, h, w)      |
+| `pair(x, t, context, geometry_condition=None)` | -> prediction, same shape as x (B, C_a + C_g, h, w); the condition (B, C_g, h, w) for a self-conditioned pair |
+| `self_conditioned`                   | whether the pair reads a geometry condition (models/pair.py) |
 | `decode(x)`                          | -> (albedo (B, H, W, 3) uint8, geometry (B, H, W, C + 1) float32 numpy) |
 """
 

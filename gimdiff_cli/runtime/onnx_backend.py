@@ -53,6 +53,8 @@ class OnnxBackend:
         self.geometry_channels = int(latents["geometry_channels"])
         self.scale_factor = int(latents["vae_scale_factor"])
         self.latent_multiple = int(self.onnx.get("latent_multiple", 1))
+        # a self-conditioned pair's graph takes the geometry branch's previous prediction (exporters/onnx.py)
+        self.self_conditioned = "geometry_condition" in {i.name for i in pair.get_inputs()}
         graphs = self.onnx["graphs"]
         self._dtypes = {name: DTYPES[g["dtype"]] for name, g in graphs.items()}
         sched = self.path / index["components"]["scheduler"] / "scheduler_config.json"
@@ -128,18 +130,23 @@ class OnnxBackend:
     def attach_style(self, *args, **kwargs):
         raise InputError(f"{self.path}: IP-Adapter styles need the torch backend (a torch bundle)")
 
-    def pair(self, x: np.ndarray, t: int, context: np.ndarray) -> np.ndarray:
-        """x (B, C_a + C_g, h, w), context (B, 77, D) -> float32 prediction like x."""
+    def pair(self, x: np.ndarray, t: int, context: np.ndarray, geometry_condition: np.ndarray | None = None) -> np.ndarray:
+        """x (B, C_a + C_g, h, w), context (B, 77, D) -> float32 prediction like x. geometry_condition:
+        a self-conditioned pair's previous geometry prediction, (B, C_g, h, w) (None: zeros)."""
         if isinstance(context, tuple):
             raise InputError(f"{self.path}: IP-Adapter styles need the torch backend (a torch bundle)")
         dt = self._dtypes["pair"]
         a, g = x[:, : self.albedo_channels], x[:, self.albedo_channels:]
-        pa, pg = self._pair.run(None, {
+        feed = {
             "sample_albedo": np.ascontiguousarray(a, dtype=dt),
             "sample_geometry": np.ascontiguousarray(g, dtype=dt),
             "timestep": np.full((x.shape[0],), int(t), dtype=np.int64),
             "encoder_hidden_states": np.ascontiguousarray(context, dtype=dt),
-        })
+        }
+        if self.self_conditioned:
+            feed["geometry_condition"] = (np.zeros_like(feed["sample_geometry"]) if geometry_condition is None
+                                          else np.ascontiguousarray(geometry_condition, dtype=dt))
+        pa, pg = self._pair.run(None, feed)
         return np.concatenate([pa, pg], axis=1).astype(np.float32, copy=False)
 
     def decode(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

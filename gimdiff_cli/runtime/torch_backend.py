@@ -45,6 +45,8 @@ class TorchBackend:
         self.albedo_channels = int(latents["albedo_channels"])
         self.geometry_channels = int(latents["geometry_channels"])
         self.scale_factor = int(latents["vae_scale_factor"])
+        # whether `pair` takes a geometry condition (a self-conditioned pair, models/pair.py)
+        self.self_conditioned = bool(bundle.pair.geometry_self_condition)
 
     @classmethod
     def open(cls, path: Path, device: str = "auto", dtype: str = "auto") -> "TorchBackend":
@@ -82,18 +84,20 @@ class TorchBackend:
         return encoder.embed(style_image).to(self.dtype)
 
     @torch.no_grad()
-    def pair(self, x: torch.Tensor, t: int, context) -> torch.Tensor:
-        """context: text embeddings (B, L, D), or (text, image_embeds) with an IP-Adapter attached."""
+    def pair(self, x: torch.Tensor, t: int, context, geometry_condition: torch.Tensor | None = None) -> torch.Tensor:
         """x: the float32 sampler state; the UNets see it in the backend's dtype, and their
-        predictions come back as float32, so the sampler's arithmetic never rounds to bf16."""
+        predictions come back as float32, so the sampler's arithmetic never rounds to bf16.
+        context: text embeddings (B, L, D), or (text, image_embeds) with an IP-Adapter attached.
+        geometry_condition: a self-conditioned pair's previous geometry prediction (None: zeros)."""
         xm = x.to(self.dtype)
         a, g = xm[:, : self.albedo_channels], xm[:, self.albedo_channels:]
         timestep = torch.full((x.shape[0],), int(t), device=self.device, dtype=torch.long)
+        extra = {} if geometry_condition is None else {"geometry_condition": geometry_condition.to(self.dtype)}
         if isinstance(context, tuple):
             text, image = context
-            pa, pg = self.bundle.pair(a, g, timestep, text, added_cond_kwargs={"image_embeds": [image]})
+            pa, pg = self.bundle.pair(a, g, timestep, text, added_cond_kwargs={"image_embeds": [image]}, **extra)
         else:
-            pa, pg = self.bundle.pair(a, g, timestep, context)
+            pa, pg = self.bundle.pair(a, g, timestep, context, **extra)
         return torch.cat([pa, pg], dim=1).float()
 
     @torch.no_grad()

@@ -10,7 +10,7 @@ A sampler runs a model `model(x, t) -> prediction` from noise to a clean state:
 
 from gimdiff_cli.sampling.guidance import guided, rescale_guidance
 from gimdiff_cli.sampling.samplers import SAMPLERS, denoise, gaussian_noise, sample_ddim, sample_dpmpp_2m
-from gimdiff_cli.sampling.streams import with_geometry_prediction
+from gimdiff_cli.sampling.streams import with_geometry_prediction, with_self_condition
 from gimdiff_cli.sampling.schedule import (
     Schedule,
     betas_for,
@@ -39,4 +39,5 @@ __all__ = [
     "sample_dpmpp_2m",
     "timesteps",
     "with_geometry_prediction",
+    "with_self_condition",
 ]

@@ -6,16 +6,43 @@ samplers and the guidance take one parameterisation for the whole state, the sch
 geometry channels are rewritten into it right after the network, with the exact identity of
 `sample_to_prediction`. Guidance then mixes the same quantity in both halves of a stream, and
 since the rewrite is affine in x0 with the same x for both halves, guiding v is guiding x0.
+
+A self-conditioned pair (models/pair.py) also reads the geometry branch's previous output
+(`with_self_condition`), which sits below both: it hands the network its own last x0, per row of
+the batch the network sees (so the unconditional and conditional halves of a guided batch each
+keep their own), before anything rewrites or guides it.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
-from gimdiff_cli.sampling.guidance import ConditionedModel, _cat
+from gimdiff_cli.sampling.guidance import ConditionedModel, _cat, _is_torch
 from gimdiff_cli.sampling.schedule import PREDICTION_TYPES, Schedule, sample_to_prediction
 
 STREAM_PREDICTIONS = ("sample", *PREDICTION_TYPES)
+
+SelfConditionedModel = Callable[[Any, int, Any, Any], Any]  # (x, t, context, geometry condition or None)
+
+
+def with_self_condition(model: SelfConditionedModel, split: int) -> ConditionedModel:
+    """`model(x, t, context, condition) -> pred`, a self-conditioned pair -> `model(x, t, context)`
+    that passes each call the geometry channels [split:] of the previous call's prediction (None,
+    read as zeros, on the first call or when the batch size changes). Keeps state: one per sampling
+    run. For samplers that call the model once per step (DDIM, DPM-Solver++ 2M), as Chen et al.
+    2022 sample."""
+    last: dict[str, Any] = {}
+
+    def conditioned(x: Any, t: int, context: Any) -> Any:
+        previous = last.get("geometry")
+        if previous is not None and previous.shape[0] != x.shape[0]:
+            previous = None
+        pred = model(x, t, context, previous)
+        geometry = pred[:, split:]
+        last["geometry"] = geometry.clone() if _is_torch(geometry) else geometry.copy()
+        return pred
+
+    return conditioned
 
 
 def with_geometry_prediction(model: ConditionedModel, schedule: Schedule, split: int,

@@ -214,14 +214,24 @@ class AlbedoVAEObjective(nn.Module):
 class PairObjective(nn.Module):
     """The method's loss: MSE to the v (or epsilon) target on both streams, summed. weight_g:
     (B,) per-sample weights of the geometry term (x0-predicting branches, `sample_loss_weight`),
-    or None for a plain mean."""
+    or None for a plain mean. self_condition: (B,) bool for a self-conditioned pair
+    (models/pair.py): those samples' geometry condition is the branch's own x0 from a first pass
+    without gradients (on them alone), the others' zeros; None for a pair without it."""
 
     def __init__(self, pair: nn.Module):
         super().__init__()
         self.pair = pair
 
-    def forward(self, xa, xg, t, ctx, target_a, target_g, weight_g=None):
-        pa, pg = self.pair(xa, xg, t, ctx)
+    def forward(self, xa, xg, t, ctx, target_a, target_g, weight_g=None, self_condition=None):
+        condition = None
+        if self_condition is not None:
+            condition = torch.zeros_like(xg)
+            if bool(self_condition.any()):
+                sel = self_condition
+                with torch.no_grad():
+                    _, first = self.pair(xa[sel], xg[sel], t[sel], ctx[sel])
+                condition[sel] = first.to(condition.dtype)
+        pa, pg = self.pair(xa, xg, t, ctx, geometry_condition=condition)
         la = F.mse_loss(pa.float(), target_a)
         if weight_g is None:
             lg = F.mse_loss(pg.float(), target_g)
@@ -290,6 +300,19 @@ def encode(vae: nn.Module, posterior: tuple[torch.Tensor, torch.Tensor], eps: to
     mean, std = posterior
     shift = vae.config.get("shift_factor", None) or 0.0
     return (mean + std * eps - shift) * float(vae.config.scaling_factor)
+
+
+# Self-conditioned pairs: the share of training samples whose geometry condition is the branch's own
+# first estimate (the rest see zeros, as the first sampling step does). Chen et al. 2022 use 0.5; the
+# first pass costs a forward of those samples, about 1/6 more per step.
+SELF_CONDITION_RATE = 0.5
+
+
+def self_condition_draws(seeds: list[int], device) -> torch.Tensor:
+    """(B,) bool, True with probability SELF_CONDITION_RATE, drawn from each sample's seed in a
+    stream of its own (the seed xor a constant): the noise the seed draws stays what it was."""
+    draws = [torch.rand((), generator=torch.Generator().manual_seed(int(s) ^ 0x5E1F)) for s in seeds]
+    return (torch.stack(draws) < SELF_CONDITION_RATE).to(device)
 
 
 # x0-predicting branches: the loss on x0 is weighted by min(1 / sigma^2, cap). 1 / sigma^2 turns it
@@ -361,6 +384,8 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
     out = {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
     if models.geometry_prediction == "sample":
         out["weight_g"] = sample_loss_weight(models, t)
+    if models.pair.geometry_self_condition:
+        out["self_condition"] = self_condition_draws(seeds, device)
     return out
 
 
@@ -407,22 +432,28 @@ def set_latent_scale(vae: nn.Module, stats: torch.Tensor) -> tuple[float, float]
 
 
 def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cross_attention: bool = False,
-                 seed: int = 0, geometry_encoding: str = "vae", geometry_scale: float = 1.0) -> Path:
+                 seed: int = 0, geometry_encoding: str = "vae", geometry_scale: float = 1.0,
+                 geometry_self_condition: bool = False) -> Path:
     """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
     init-model (rank 0 builds it, the others wait at `barrier`)."""
     from gimdiff_cli.bundle_index import INDEX
 
     base = Path(base)
     if (base / INDEX).is_file():
-        if geometry_scale != 1.0:  # a bundle's codec holds its scale; a config must not silently disagree
-            from gimdiff_cli.bundle_index import read_index
-            from gimdiff_cli.jsonfile import read_json_object
+        # a bundle holds its architecture; a config must not silently disagree with it
+        from gimdiff_cli.bundle_index import read_index
+        from gimdiff_cli.jsonfile import read_json_object
 
-            folder = base / read_index(base)["components"]["geometry_vae"]
-            have = read_json_object(folder / "config.json").get("scaling_factor")
+        components = read_index(base)["components"]
+        if geometry_scale != 1.0:
+            have = read_json_object(base / components["geometry_vae"] / "config.json").get("scaling_factor")
             if have != geometry_scale:
                 raise InputError(f"{base}: base.geometry_scale {geometry_scale} is for SD folders; this bundle's geometry "
                                  f"codec has scaling_factor {have} (leave geometry_scale out, or start from an SD folder)")
+        if geometry_self_condition and not read_json_object(base / components["pair"] / "config.json").get(
+                "geometry_self_condition", False):
+            raise InputError(f"{base}: base.geometry_self_condition is for SD folders; this bundle's pair is not "
+                             "self-conditioned (leave it out, or start from an SD folder)")
         return base
     if not (base / "model_index.json").is_file():
         raise InputError(f"{base}: base.path is neither a gimdiff bundle ({INDEX}) nor an SD folder (model_index.json)")
@@ -431,7 +462,8 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
         from gimdiff_cli.models.init_model import init_model
 
         init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed,
-                   geometry_encoding=geometry_encoding, geometry_scale=geometry_scale)
+                   geometry_encoding=geometry_encoding, geometry_scale=geometry_scale,
+                   geometry_self_condition=geometry_self_condition)
     barrier()
     return out
 
