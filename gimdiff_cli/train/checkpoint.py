@@ -140,11 +140,12 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state(state["cuda"].cpu())
 
 
-def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
+def write_bundle(path: Path, models, stages_cfg, seed: int, checkpoint: dict | None = None) -> Path:
     """The trained model as a bundle that `gimdiff generate --model` reads: the start bundle's
     settings with "trained": true, the default resolution the pair last trained at, and a
     "training" summary (holding the start bundle's own as "start_bundle_training", if it has
-    one). `models` is a stages.Models; `stages_cfg` the config's stages."""
+    one). `models` is a stages.Models; `stages_cfg` the config's stages; `checkpoint`: where a
+    bundle made from a checkpoint was cut (train/snapshot.py), kept as "training.checkpoint"."""
     from gimdiff_cli.bundle_index import bundle_settings
     from gimdiff_cli.models.bundle import save_bundle
 
@@ -164,7 +165,8 @@ def write_bundle(path: Path, models, stages_cfg, seed: int) -> Path:
                                          **({"geometry_head": s.geometry_head} if s.geometry_head else {}),
                                          **({"decoder_only": True} if s.decoder_only else {}),
                                          **({"bleed_target": True} if s.bleed_target else {})}
-                                        for s in stages_cfg]}}
+                                        for s in stages_cfg],
+                             **({"checkpoint": checkpoint} if checkpoint else {})}}
     return save_bundle(path, pair=models.pair, albedo_vae=models.albedo_vae, geometry_vae=models.geometry_vae,
                        text_model=getattr(models.text, "model", models.text),  # CLIPText.model, or a SentenceText
                        tokenizer_dir=models.bundle / models.index["components"]["tokenizer"],
