@@ -385,6 +385,8 @@ def main() -> None:
     ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
                     help="lay references and floor out with these slot templates (default: those the "
                          "model card names, if the model was trained on slot layouts)")
+    ap.add_argument("--zero-condition", action="store_true",
+                    help="a self-conditioned model sampled with zero conditions at every step (an ablation)")
     ap.add_argument("--extract", action="append", default=[], metavar="KEY=VALUE",
                     help="extract_mesh keyword (JSON value), repeatable; default " + json.dumps(DEFAULT_EXTRACT))
     args = ap.parse_args()
@@ -402,6 +404,10 @@ def main() -> None:
     gen = {"steps": args.steps, "guidance": args.guidance, "geometry_guidance": args.geometry_guidance}
     model = args.model or default_model("auto")
     backend = open_backend(model)
+    if args.zero_condition:
+        if not backend.self_conditioned:
+            ap.error(f"--zero-condition: {model} is not self-conditioned")
+        backend.self_conditioned = False  # generate then feeds the pair no previous prediction: zeros
     defaults = backend.settings.get("defaults", {})
     resolution = int(defaults.get("resolution", 64))
     if args.slots is None:
@@ -492,7 +498,7 @@ def main() -> None:
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
                "per_category": n, "points": args.points, "generation": gen, "extract": settings,
-               "chart_gap": args.chart_gap, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
+               "chart_gap": args.chart_gap, "zero_condition": args.zero_condition, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
                "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
                "categories": results, "overall": overall, "components_within": within, "roundtrip": rt, "seconds": timing, "objects": per_object}
         args.json.parent.mkdir(parents=True, exist_ok=True)
