@@ -199,6 +199,8 @@ def test_torch_and_onnx_bundles_generate_alike_and_use_the_condition(tmp_path, b
     assert (a.mask != b.mask).mean() < 0.01
     both = a.mask & b.mask
     assert both.any() and np.abs(a.xyz[both] - b.xyz[both]).max() < 1e-3
-    t.self_conditioned = False  # the same network fed zeros at every step: another sample
-    c = generate(t, req).gims[0]
+    t.self_conditioned = o.self_conditioned = False  # the same network fed zeros at every step: another sample
+    c, d = generate(t, req).gims[0], generate(o, req).gims[0]
     assert not np.array_equal(a.xyz, c.xyz)
+    both = c.mask & d.mask
+    assert both.any() and np.abs(c.xyz[both] - d.xyz[both]).max() < 1e-3

@@ -53,8 +53,10 @@ class OnnxBackend:
         self.geometry_channels = int(latents["geometry_channels"])
         self.scale_factor = int(latents["vae_scale_factor"])
         self.latent_multiple = int(self.onnx.get("latent_multiple", 1))
-        # a self-conditioned pair's graph takes the geometry branch's previous prediction (exporters/onnx.py)
-        self.self_conditioned = "geometry_condition" in {i.name for i in pair.get_inputs()}
+        # a self-conditioned pair's graph takes the geometry branch's previous prediction (exporters/onnx.py);
+        # `self_conditioned` is what generate reads (False feeds zeros at every step), the graph's need stays
+        self._takes_condition = "geometry_condition" in {i.name for i in pair.get_inputs()}
+        self.self_conditioned = self._takes_condition
         graphs = self.onnx["graphs"]
         self._dtypes = {name: DTYPES[g["dtype"]] for name, g in graphs.items()}
         sched = self.path / index["components"]["scheduler"] / "scheduler_config.json"
@@ -143,7 +145,7 @@ class OnnxBackend:
             "timestep": np.full((x.shape[0],), int(t), dtype=np.int64),
             "encoder_hidden_states": np.ascontiguousarray(context, dtype=dt),
         }
-        if self.self_conditioned:
+        if self._takes_condition:
             feed["geometry_condition"] = (np.zeros_like(feed["sample_geometry"]) if geometry_condition is None
                                           else np.ascontiguousarray(geometry_condition, dtype=dt))
         pa, pg = self._pair.run(None, feed)
