@@ -32,18 +32,12 @@ def main() -> None:
     from gimdiff_cli.bundle_index import bundle_settings
     from gimdiff_cli.models.bundle import save_bundle
     from gimdiff_cli.models.pair import CollaborativeUNet
-    from gimdiff_cli.train import checkpoint as ckpt
-    from gimdiff_cli.train import stages
+    from gimdiff_cli.train.snapshot import models_at
 
-    weights, state = ckpt.load_checkpoint(args.checkpoint)
-    kinds = [s["kind"] for s in state["config"]["stages"]][: state["stage"] + (1 if state["stage_done"] else 0)]
+    models, cfg, state = models_at(args.checkpoint)
+    kinds = [s.kind for s in cfg.stages][: state["stage"] + (1 if state["stage_done"] else 0)]
     if "base" not in kinds:
         sys.exit(f"{args.checkpoint}: taken before the run's base stage ended (stages done: {kinds})")
-    models = stages.open_models(Path(state["start_bundle"]), torch.device("cpu"))
-    stages.load_mutable_weights(models, weights, str(args.checkpoint))
-    for name in stages.VAE_KINDS.values():
-        if name in state:
-            models.module(name).register_to_config(**state[name])
     torch.manual_seed(args.seed)
     pair = CollaborativeUNet.from_base(models.pair.base, models.pair.geometry_channels,
                                        geometry_self_condition=args.self_condition)

@@ -15,13 +15,9 @@ from pathlib import Path
 from gimdiff_cli.errors import InputError
 
 
-def bundle_from_checkpoint(checkpoint: str | Path, out: str | Path, ema: bool = True, device: str = "cpu") -> Path:
-    """checkpoint: a RUN_DIR/checkpoints/step_* folder -> the bundle written at `out`.
-
-    ema: the averaged weights of the checkpoint's stage where it kept them (the live ones
-    otherwise, and for modules earlier stages trained, whose averages were copied in when those
-    stages ended). The bundle's `training` summary lists the config's stages as the run planned
-    them, not how far it got: its index says where it was cut (`training.checkpoint`)."""
+def models_at(checkpoint: str | Path, device: str = "cpu"):
+    """checkpoint: a RUN_DIR/checkpoints/step_* folder -> (stages.Models with the checkpoint's live
+    weights and latent scales, the run's TrainConfig, the checkpoint's state dict)."""
     import torch
 
     from gimdiff_cli.train import checkpoint as ckpt
@@ -40,6 +36,23 @@ def bundle_from_checkpoint(checkpoint: str | Path, out: str | Path, ema: bool = 
     for name in stages.VAE_KINDS.values():
         if name in state:
             models.module(name).register_to_config(**state[name])
+    return models, cfg, state
+
+
+def bundle_from_checkpoint(checkpoint: str | Path, out: str | Path, ema: bool = True, device: str = "cpu") -> Path:
+    """checkpoint: a RUN_DIR/checkpoints/step_* folder -> the bundle written at `out`.
+
+    ema: the averaged weights of the checkpoint's stage where it kept them (the live ones
+    otherwise, and for modules earlier stages trained, whose averages were copied in when those
+    stages ended). The bundle's `training` summary lists the config's stages as the run planned
+    them, not how far it got: its index says where it was cut (`training.checkpoint`)."""
+    import torch
+
+    from gimdiff_cli.train import checkpoint as ckpt
+    from gimdiff_cli.train import stages
+
+    checkpoint = Path(checkpoint)
+    models, cfg, state = models_at(checkpoint, device)
     averaged = (state.get("ema") or {}).get("shadow", {}) if ema else {}
     if averaged:
         objective = stages.objective(cfg.stages[state["stage"]].kind, models, cfg.stages[state["stage"]].decoder_only)
