@@ -85,6 +85,13 @@ def test_the_default_model_configs_read_back(name):
     assert cfg.base.path.endswith("default_model/torch") == (name == "default_albedo_decoder.yaml")
 
 
+def test_the_self_conditioning_ab_config_is_the_recipes_first_pair_stage_on_bled_atlases():
+    ab, recipe = load_config(REPO / "configs" / "selfcond_ab.yaml"), load_config(REPO / "configs" / "default.yaml")
+    assert ab.stages == recipe.stages[2:3] and ab.stages[0].kind == "pair"
+    assert ab.base.geometry_self_condition and ab.data.albedo_background == "bleed"
+    assert (ab.base.geometry_encoding, ab.base.geometry_scale) == (recipe.base.geometry_encoding, recipe.base.geometry_scale)
+
+
 def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     good = "data: {path: d}\nbase: {path: b}\n"
