@@ -90,6 +90,12 @@ def test_a_condition_is_refused_where_it_does_not_fit(bundle, sd, tmp_path):
                           geometry_self_condition=True)
     with pytest.raises(InputError, match="patch encoding only"):
         init_model(sd, tmp_path / "vae", geometry_self_condition=True)
+    from gimdiff_cli.train.stages import start_bundle
+
+    unconditioned, _ = init_model(sd, tmp_path / "plain", geometry_encoding="patch")
+    with pytest.raises(InputError, match="not self-conditioned"):  # a config may not disagree with its start bundle
+        start_bundle(unconditioned, tmp_path / "run", True, lambda: None, geometry_self_condition=True)
+    assert start_bundle(bundle, tmp_path / "run", True, lambda: None, geometry_self_condition=True) == bundle
     with pytest.raises(ValueError, match="geometry_self_condition"):
         BaseModelConfig(path="x", geometry_self_condition=True)  # the VAE encoding's branch predicts v
     assert BaseModelConfig(path="x", geometry_encoding="patch", geometry_self_condition=True).geometry_self_condition

@@ -77,9 +77,10 @@ class BaseModelConfig:
     # every timestep by its square (input scaling, Chen 2023): a 4x4 patch of a smooth surface is so
     # redundant that at scale 1 its layout is legible at t = 900 (docs/default-model.md).
     geometry_scale: float = 1.0
-    # Only for an SD folder and the patch encoding: the geometry branch also reads its own previous
-    # x0 estimate (self-conditioning, Chen et al. 2022; models/pair.py): zeros or, for half of the
-    # training samples, a first gradient-free pass's; at sampling, the previous step's prediction.
+    # For the patch encoding, an SD folder (a bundle start must be self-conditioned already): the
+    # geometry branch also reads its own previous x0 estimate (self-conditioning, Chen et al. 2022;
+    # models/pair.py): zeros or, for half of the training samples, a first gradient-free pass's; at
+    # sampling, the previous step's prediction.
     geometry_self_condition: bool = False
 
     def __post_init__(self):
