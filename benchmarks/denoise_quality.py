@@ -21,6 +21,9 @@ Sampling ends on the x0 the pair predicts at its last step (t = 39 of 25 trailin
   adds (compare shape_quality.py's samples).
 - **when the layout is decided** (`--trajectory STEPS`): sampling the reported prompts, the mask
   of the geometry x0 predicted at each step against the sample's final mask (IoU).
+
+A self-conditioned pair (models/pair.py) is called here with zero conditions, as at the first
+sampling step: the one-call tables measure the branch without its previous estimate.
 """
 
 from __future__ import annotations
