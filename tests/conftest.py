@@ -69,3 +69,23 @@ def gltf_validate():
         return [json.loads(line) for line in out.stdout.splitlines()]
 
     return validate
+
+
+def whole_and_resumed(cfg, run_a: Path, run_b: Path, step: int) -> tuple[dict, dict]:
+    """Train `cfg` into run_a in one go and into run_b stopped after global step `step` and resumed
+    (`--resume`) -> the weights of each run's last checkpoint (name -> tensor)."""
+    from gimdiff_cli.train.checkpoint import latest_checkpoint, load_checkpoint
+    from gimdiff_cli.train.loop import train
+
+    class Stop(Exception):
+        pass
+
+    def stop(event):
+        if event["type"] == "step" and event["step"] == step:
+            raise Stop
+
+    train(cfg, run_a)
+    with pytest.raises(Stop):
+        train(cfg, run_b, callback=stop)
+    train(cfg, run_b, resume=True)
+    return tuple(load_checkpoint(latest_checkpoint(r))[0] for r in (run_a, run_b))

@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
-from conftest import REPO  # noqa: E402
+from conftest import REPO, whole_and_resumed  # noqa: E402
 from tiny_sd import write_tiny_sd  # noqa: E402
 from gimdiff_cli.errors import InputError  # noqa: E402
 from gimdiff_cli.models.pair import CollaborativeUNet  # noqa: E402
@@ -106,25 +106,13 @@ def test_geometry_head_is_a_pair_stage_option(tmp_path):
 
 
 def test_a_head_stage_grows_trains_and_resumes_to_the_same_weights(tmp_path, sample):
-    from gimdiff_cli.train.checkpoint import latest_checkpoint, load_checkpoint
     from gimdiff_cli.train.loop import train
 
     cfg = load_config(TINY, [f"data.path={sample['gims']}", f"base.path={sample['tiny_sd']}",
                              "base.geometry_encoding=patch", STAGES, "checkpoint_every=2", "log_every=1",
                              "validation=null"])
-    train(cfg, tmp_path / "a")
-
-    class Stop(Exception):
-        pass
-
-    def stop_at_7(event):  # mid head stage: the head must be grown again before its weights load
-        if event["type"] == "step" and event["step"] == 7:
-            raise Stop
-
-    with pytest.raises(Stop):
-        train(cfg, tmp_path / "b", callback=stop_at_7)
-    train(cfg, tmp_path / "b", resume=True)
-    wa, wb = (load_checkpoint(latest_checkpoint(tmp_path / r))[0] for r in "ab")
+    # stopped mid head stage: the head must be grown again before its weights load
+    wa, wb = whole_and_resumed(cfg, tmp_path / "a", tmp_path / "b", 7)
     assert sorted(wa) == sorted(wb) and any(k.startswith("pair.geometry_head.") for k in wa)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert float(wa["pair.geometry_head.conv_out.weight"].abs().max()) > 0  # trained away from zero

@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("diffusers")
 
-from conftest import REPO  # noqa: E402
+from conftest import REPO, whole_and_resumed  # noqa: E402
 from tiny_sd import write_tiny_sd  # noqa: E402
 from gimdiff_cli.errors import InputError  # noqa: E402
 from gimdiff_cli.models.pair import CollaborativeUNet  # noqa: E402
@@ -157,27 +157,13 @@ def test_sampling_hands_each_call_the_previous_geometry_prediction():
 
 
 def test_a_self_conditioned_run_trains_checkpoints_and_resumes_to_the_same_weights(tmp_path):
-    from gimdiff_cli.train.checkpoint import latest_checkpoint, load_checkpoint
-    from gimdiff_cli.train.loop import train
     from gimdiff_cli.train.sample_data import make_sample_data
 
     sample = make_sample_data(tmp_path / "sample", resolution=64)
     cfg = load_config(TINY, [f"data.path={sample['gims']}", f"base.path={sample['tiny_sd']}",
                              "base.geometry_encoding=patch", "base.geometry_self_condition=true", PAIR_STAGE,
                              "checkpoint_every=2", "log_every=1", "validation=null"])
-    train(cfg, tmp_path / "a")
-
-    class Stop(Exception):
-        pass
-
-    def stop_at_3(event):
-        if event["type"] == "step" and event["step"] == 3:
-            raise Stop
-
-    with pytest.raises(Stop):
-        train(cfg, tmp_path / "b", callback=stop_at_3)
-    train(cfg, tmp_path / "b", resume=True)
-    wa, wb = (load_checkpoint(latest_checkpoint(tmp_path / r))[0] for r in "ab")
+    wa, wb = whole_and_resumed(cfg, tmp_path / "a", tmp_path / "b", 3)
     assert sorted(wa) == sorted(wb) and all(torch.equal(wa[k], wb[k]) for k in wa)
     config = json.loads((tmp_path / "a" / "model" / "pair" / "config.json").read_text())
     assert config["geometry_self_condition"] is True
