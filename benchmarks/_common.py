@@ -37,3 +37,16 @@ def table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def guidance_interval_arg(text: str):
+    """argparse type of a --guidance-interval LOW,HIGH option (gimdiff generate's)."""
+    import argparse
+
+    from gimdiff_cli.errors import InputError
+    from gimdiff_cli.generate import parse_guidance_interval
+
+    try:
+        return parse_guidance_interval(text)
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None

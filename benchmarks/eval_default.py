@@ -48,7 +48,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from _common import machine, table  # noqa: E402
+from _common import guidance_interval_arg, machine, table  # noqa: E402
 
 # (prompt, category, colour). The first of each category is its held-out pair (synth.HELD_OUT).
 PROMPTS = [
@@ -256,6 +256,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int)
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float, help="as generate's option (default: --guidance)")
+    ap.add_argument("--guidance-interval", type=guidance_interval_arg, metavar="LOW,HIGH", help="as generate's option")
     ap.add_argument("--min-chart-pixels", type=int, help="as generate's option (default: one latent cell)")
     ap.add_argument("--smooth", type=int, help="iterations, as generate's option (default: the model's)")
     ap.add_argument("--captions", type=Path, help="training captions.jsonl: prompts found there are reported")
@@ -293,7 +294,9 @@ def main() -> None:
         for n, (prompt, category, colour) in enumerate(prompts[:args.prompts]):
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 gim = generate(backend, GenerateRequest(prompt=prompt, seed=seed, steps=args.steps, guidance=args.guidance,
-                                                        geometry_guidance=args.geometry_guidance, min_chart_pixels=args.min_chart_pixels)).gims[0]
+                                                        geometry_guidance=args.geometry_guidance,
+                                                        guidance_interval=args.guidance_interval,
+                                                        min_chart_pixels=args.min_chart_pixels)).gims[0]
                 mesh = extract_mesh(gim, **smoothing)
                 row = {"prompt": prompt, "category": category, "colour": colour, "seed": seed,
                        "parts": len(mesh.parts), "faces": mesh.num_faces}

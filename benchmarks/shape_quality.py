@@ -57,7 +57,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, table  # noqa: E402  (sets one thread per library before numpy)
+from _common import guidance_interval_arg, machine, table  # noqa: E402  (sets one thread per library before numpy)
 
 import numpy as np  # noqa: E402
 
@@ -377,6 +377,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int)
     ap.add_argument("--guidance", type=float)
     ap.add_argument("--geometry-guidance", type=float)
+    ap.add_argument("--guidance-interval", type=guidance_interval_arg, metavar="LOW,HIGH",
+                    help="guide only at noise levels sigma/alpha in (LOW, HIGH]; HIGH inf for no bound")
     ap.add_argument("--validation", action="store_true",
                     help="sample eval_default.py's validation prompts (for choosing settings; report the default set)")
     ap.add_argument("--chart-gap", type=int, default=2,
@@ -401,7 +403,8 @@ def main() -> None:
     if unknown or args.per_category < 1:
         ap.error(f"unknown categories {unknown} (known: {', '.join(CATEGORIES)})" if unknown else "--per-category >= 1")
     settings = parse_extract(args.extract)
-    gen = {"steps": args.steps, "guidance": args.guidance, "geometry_guidance": args.geometry_guidance}
+    gen = {"steps": args.steps, "guidance": args.guidance, "geometry_guidance": args.geometry_guidance,
+           "guidance_interval": args.guidance_interval}
     model = args.model or default_model("auto")
     backend = open_backend(model)
     if args.zero_condition:

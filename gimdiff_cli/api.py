@@ -237,7 +237,8 @@ class Model:
     def generate_batch(self, prompts: Sequence[str | Prompt], *, seed: int = 0, negative: str = "",
                        num_samples: int = 1, batch_size: int | None = None, steps: int | None = None,
                        guidance: float | None = None, geometry_guidance: float | None = None,
-                       guidance_rescale: float | None = None, resolution: int | None = None,
+                       guidance_rescale: float | None = None,
+                       guidance_interval: tuple[float, float | None] | None = None, resolution: int | None = None,
                        sampler: str | None = None, min_chart_pixels: int | None = None, style=None,
                        progress: Progress | None = None) -> list[Sample]:
         """Sample every prompt together, `batch_size` prompts to a sampler batch (None: all at
@@ -247,8 +248,10 @@ class Model:
             a text takes `seed` and `negative`. A prompt's samples equal those of generating it
             alone with the same seed (gimdiff_cli/generate.py says how exactly).
         steps, guidance (the albedo stream's scale), geometry_guidance, guidance_rescale,
-            resolution (pixels), sampler ("dpmpp_2m" or "ddim"), min_chart_pixels: None takes the
-            bundle's default. style: from `attach_style`.
+            guidance_interval ((low, high): guide only at noise levels sigma/alpha in (low, high],
+            high None for no bound; (0, None) guides every step), resolution (pixels), sampler
+            ("dpmpp_2m" or "ddim"), min_chart_pixels: None takes the bundle's default. style: from
+            `attach_style`.
         progress(step, total) after each sampler step, total = steps x sampler batches.
         """
         items = [p if isinstance(p, Prompt) else Prompt(str(p), seed, negative) for p in prompts]
@@ -262,7 +265,7 @@ class Model:
         for c, chunk in enumerate(chunks):
             req = GenerateRequest(batch=tuple(chunk), num_samples=num_samples, steps=steps, guidance=guidance,
                                   geometry_guidance=geometry_guidance, guidance_rescale=guidance_rescale,
-                                  resolution=resolution, sampler=sampler, style=style,
+                                  guidance_interval=guidance_interval, resolution=resolution, sampler=sampler, style=style,
                                   min_chart_pixels=min_chart_pixels)
             done = c * (total // len(chunks))
             step = (lambda i, n, done=done: progress(done + i, total)) if progress else None

@@ -17,14 +17,17 @@ float32 rounding (torch on the CPU: positions within 9e-7, docs/api.md).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
+from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim import GeometryImage, from_model_space
-from gimdiff_cli.sampling import SAMPLERS, guided, sampling_schedule, with_geometry_prediction, with_self_condition
+from gimdiff_cli.sampling import (SAMPLERS, guided, sampling_schedule, sigma_interval, with_geometry_prediction,
+                                  with_self_condition)
 from gimdiff_cli.sampling.guidance import _cat
 
 MASK_THRESHOLD = 0.0  # the mask channel is trained towards +1 inside charts and -1 outside
@@ -49,6 +52,9 @@ class GenerateRequest:
     guidance: float | None = None
     geometry_guidance: float | None = None
     guidance_rescale: float | None = None
+    # Guidance only at noise levels sigma/alpha in (low, high] (sampling.sigma_interval); high None
+    # is no upper bound. None: the bundle's default, else every step.
+    guidance_interval: tuple[float, float | None] | None = None
     resolution: int | None = None
     sampler: str | None = None
     style: object = None  # (1, 1, D) IP-Adapter image embeddings from backend.attach_style, or None
@@ -77,6 +83,8 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
     geometry_scale = req.geometry_guidance if req.geometry_guidance is not None else defaults.get("geometry_guidance")
     rescale = req.guidance_rescale if req.guidance_rescale is not None else defaults.get("guidance_rescale", 0.7)
+    interval = guidance_interval(req.guidance_interval if req.guidance_interval is not None
+                                 else defaults.get("guidance_interval"))
     resolution = req.resolution or defaults.get("resolution", 768)
     sampler = SAMPLERS[req.sampler or defaults.get("sampler", "dpmpp_2m")]
     factor = backend.scale_factor
@@ -103,8 +111,9 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     network = with_self_condition(backend.pair, backend.albedo_channels) if backend.self_conditioned else backend.pair
     pair = with_geometry_prediction(network, schedule, backend.albedo_channels,
                                     backend.settings.get("latents", {}).get("geometry_prediction"))
+    guide_at = None if interval is None else sigma_interval(schedule.alpha_sigma, *interval)
     model = guided(pair, uncond_cond=context, scale=scale, geometry_scale=geometry_scale,
-                   rescale=rescale, split=backend.albedo_channels)
+                   rescale=rescale, split=backend.albedo_channels, guide_at=guide_at)
     callback = (lambda i, t, x_, x0: progress(i + 1, len(timesteps))) if progress else None
     x = sampler(model, x, schedule, timesteps, callback=callback)
     timings["sampling"] = time.perf_counter() - t0
@@ -116,11 +125,42 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     min_pixels = req.min_chart_pixels if req.min_chart_pixels is not None else int(defaults.get("min_chart_pixels", 0))
     common = {"steps": steps, "guidance": scale,
               "geometry_guidance": scale if geometry_scale is None else geometry_scale}
+    if interval is not None:
+        common["guidance_interval"] = [interval[0], None if math.isinf(interval[1]) else interval[1]]
     gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels,
                    meta={"source": "gimdiff generate", "prompt": items[k // n].text, "negative": items[k // n].negative,
                          "seed": items[k // n].seed, "sample": k % n, **common})
             for k in range(b)]
     return GenerateResult(gims=gims, timings=timings)
+
+
+def guidance_interval(value) -> tuple[float, float] | None:
+    """A guidance interval as a request or a bundle's defaults give it -> (low, high) with high
+    math.inf for no upper bound, or None (guide every step). value: None, or (low, high) with high
+    None or inf for no upper bound; (0, None) is every step too, so it comes back as None."""
+    if value is None:
+        return None
+    try:
+        low, high = value
+        low, high = float(low), math.inf if high is None else float(high)
+    except (TypeError, ValueError):
+        raise InputError(f"guidance interval {value!r}: want (low, high), high None for no bound") from None
+    if not 0 <= low < high:
+        raise InputError(f"guidance interval ({low}, {high}]: want 0 <= low < high")
+    return None if (low, high) == (0.0, math.inf) else (low, high)
+
+
+def parse_guidance_interval(text: str) -> tuple[float, float | None]:
+    """"LOW,HIGH" (HIGH "inf" for no upper bound), as the command line gives it -> (low, high or None)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        low, high = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InputError(f"guidance interval {text!r}: want LOW,HIGH (HIGH inf for no upper bound)") from None
+    interval = guidance_interval((low, high))
+    return (0.0, None) if interval is None else (interval[0], None if math.isinf(interval[1]) else interval[1])
 
 
 def _encode(backend, texts: list[str], n: int):

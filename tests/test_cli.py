@@ -187,3 +187,22 @@ def test_generate_takes_smoothing_from_the_bundle_unless_given(tmp_path, monkeyp
         assert out.exit_code == 0, out.output
     assert seen == [(3, 5), (0, 5), (1, 3)]
 
+
+
+def test_generate_takes_a_guidance_interval(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from gimdiff_cli.cli import main
+    from gimdiff_cli.gim import load_gim
+
+    if not (REPO / "gimdiff_cli" / "assets" / "default_model" / "onnx" / "gimdiff_bundle.json").is_file():
+        pytest.skip("the embedded default model is not shipped in this checkout")
+    monkeypatch.delenv("GIMDIFF_MODEL", raising=False)
+    runner = CliRunner()
+    out = runner.invoke(main, ["generate", "a red mug", "-o", str(tmp_path / "m.glb"), "--steps", "2",
+                               "--guidance-interval", "0.5,inf", "--save-gim", str(tmp_path / "m.npz")])
+    assert out.exit_code == 0, out.output
+    assert load_gim(tmp_path / "m.npz").meta["guidance_interval"] == [0.5, None]
+    for bad, why in (("3", "want LOW,HIGH"), ("2,1", "want 0 <= low < high")):
+        out = runner.invoke(main, ["generate", "a red mug", "-o", str(tmp_path / "b.glb"), "--guidance-interval", bad])
+        assert out.exit_code == 2 and why in out.output and not (tmp_path / "b.glb").exists(), out.output

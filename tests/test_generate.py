@@ -78,6 +78,28 @@ def test_bundle_defaults_set_the_geometry_guidance(bundle):
     assert default.meta["geometry_guidance"] == 1.5 and np.array_equal(default.xyz, explicit.xyz)
 
 
+def test_the_guidance_interval_comes_from_the_request_or_the_bundle(bundle):
+    backend = open_backend(bundle["path"])
+    req = dict(prompt="a red mushroom", steps=3, resolution=16, seed=3, guidance=4.0)
+    everywhere = generate(backend, GenerateRequest(**req)).gims[0]
+    unguided = generate(backend, GenerateRequest(**{**req, "guidance": 1.0})).gims[0]
+    nowhere = generate(backend, GenerateRequest(guidance_interval=(0.0, 1e-9), **req)).gims[0]
+    assert np.array_equal(nowhere.albedo, unguided.albedo) and np.array_equal(nowhere.xyz, unguided.xyz)
+    assert not np.array_equal(everywhere.albedo, unguided.albedo)
+    assert nowhere.meta["guidance_interval"] == [0.0, 1e-9] and "guidance_interval" not in everywhere.meta
+    backend.settings.setdefault("defaults", {})["guidance_interval"] = [0.0, 1e-9]
+    try:
+        default = generate(backend, GenerateRequest(**req)).gims[0]
+        # (0, inf) in a request overrides the bundle's interval: guidance at every step again
+        override = generate(backend, GenerateRequest(guidance_interval=(0.0, None), **req)).gims[0]
+    finally:
+        del backend.settings["defaults"]["guidance_interval"]
+    assert np.array_equal(default.albedo, unguided.albedo)
+    assert np.array_equal(override.albedo, everywhere.albedo) and np.array_equal(override.xyz, everywhere.xyz)
+    with pytest.raises(InputError, match="guidance interval"):
+        generate(backend, GenerateRequest(guidance_interval=(2.0, 1.0), **req))
+
+
 def _force_mask(bundle_path, sign: float):
     """Make the geometry decoder's mask channel constant: +1 everywhere or -1 everywhere."""
     from safetensors.torch import load_file, save_file

@@ -9,6 +9,7 @@ Its probability-flow ODE maps x_T = z ~ N(0, I) (zero SNR) to x_t = a MU + sqrt(
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -30,6 +31,7 @@ from gimdiff_cli.sampling import (
     rescale_zero_terminal_snr,
     sample_ddim,
     sample_dpmpp_2m,
+    sigma_interval,
     timesteps,
 )
 
@@ -378,6 +380,27 @@ def test_guidance_runs_one_doubled_batch_and_guides_each_stream():
     only = guided(recording_pair([]), uncond_cond=(uncond, cond), scale=5.0, geometry_scale=1.0,
                   split=4)(x, 500)
     np.testing.assert_array_equal(only[:, 4:], c[:, 4:])
+
+
+def test_guidance_interval_guides_inside_it_and_runs_the_cond_half_alone_outside():
+    sched = Schedule.from_config(ZSNR)
+    x, uncond, cond = pair_inputs()
+    ratio = {t: sched.alpha_sigma(t)[1] / sched.alpha_sigma(t)[0] if t < 999 else np.inf for t in (999, 500, 20)}
+    low, high = ratio[20] * 1.01, ratio[500] * 1.01  # (low, high] holds t = 500 only
+    guide_at = sigma_interval(sched.alpha_sigma, low, high)
+    assert [guide_at(t) for t in (999, 500, 20)] == [False, True, False]
+    assert sigma_interval(sched.alpha_sigma, 0.0, math.inf)(999) and sigma_interval(sched.alpha_sigma, 0.0, math.inf)(0)
+    calls = []
+    m = guided(recording_pair(calls), uncond_cond=(uncond, cond), scale=5.0, rescale=0.0, split=4,
+               guide_at=guide_at)
+    everywhere = guided(recording_pair([]), uncond_cond=(uncond, cond), scale=5.0, rescale=0.0, split=4)
+    np.testing.assert_array_equal(m(x, 500), everywhere(x, 500))
+    for t in (999, 20):
+        np.testing.assert_array_equal(m(x, t), x * cond + t / 1000)  # the cond prediction ...
+    assert [c[0][0] for c in calls] == [6, 3, 3]  # ... from B rows, not 2B
+    for bad in ((1.0, 1.0), (-1.0, 2.0)):
+        with pytest.raises(ValueError, match="guidance interval"):
+            sigma_interval(sched.alpha_sigma, *bad)
 
 
 def test_guidance_rescale_one_gives_the_cond_std_per_sample_and_stream():

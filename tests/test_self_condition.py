@@ -149,11 +149,17 @@ def test_sampling_hands_each_call_the_previous_geometry_prediction():
     first = model(x, 10, None)
     first_geometry = first[:, 2:].copy()
     first[:] = 0  # a caller writing into the prediction does not change the kept estimate
-    model(x * 2, 5, None)
-    model(x[:1], 1, None)  # another batch size: the kept rows do not fit, so zeros (None) again
-    assert seen[0] is None and seen[2] is None
+    second = model(x * 2, 5, None)[:, 2:]
+    assert seen[0] is None
     assert np.array_equal(seen[1], first_geometry)
     assert seen[1].shape == (2, 3, 3, 3)
+    # Guidance limited to an interval halves and doubles the batch (guided rows: uncond, then cond):
+    third = model(x[1:], 1, None)[:, 2:]  # 2B -> B: the conditional half's estimate
+    assert np.array_equal(seen[2], second[1:])
+    model(x, 1, None)  # B -> 2B: both halves start from the conditional estimate
+    assert np.array_equal(seen[3], np.concatenate([third, third]))
+    model(np.concatenate([x, x[:1]]), 1, None)  # any other size: the kept rows do not fit, zeros
+    assert seen[4] is None
 
 
 def test_a_self_conditioned_run_trains_checkpoints_and_resumes_to_the_same_weights(tmp_path):

@@ -36,6 +36,9 @@ def numbered(path: Path, k: int, n: int) -> Path:
 @click.option("--guidance", type=float, help="Classifier-free guidance scale (bundle default).")
 @click.option("--geometry-guidance", type=float, help="Guidance scale of the geometry stream (default: --guidance).")
 @click.option("--guidance-rescale", type=click.FloatRange(0, 1), help="Guidance rescale phi (default 0.7).")
+@click.option("--guidance-interval", metavar="LOW,HIGH", callback=lambda ctx, param, value: _interval(value),
+              help="Guide only at noise levels sigma/alpha in (LOW, HIGH], HIGH inf for no bound; 0,inf guides "
+                   "every step (default: the model's, else every step).")
 @click.option("--negative", default="", help="Negative prompt (with --prompts: of every prompt that names none).")
 @click.option("--num-samples", default=1, show_default=True, type=click.IntRange(1, 64),
               help="Samples in one batch, written as OUT_000.glb, OUT_001.glb, ...")
@@ -84,6 +87,19 @@ def generate(prompt, prompts_file, output, model, seed, negative, num_samples, f
             raise click.UsageError(f"{name} takes no path with --prompts: each file goes next to its mesh")
     _generate_file(open_engine, prompts_file, Path(output), seed, negative, fmt or "glb", batch_size or BATCH_SIZE,
                    save_gim is not None, preview is not None, mesh, explode, sampling)
+
+
+def _interval(value: str | None):
+    """--guidance-interval LOW,HIGH -> (low, high or None), or None when not given."""
+    from gimdiff_cli.errors import InputError
+    from gimdiff_cli.generate import parse_guidance_interval
+
+    if value is None:
+        return None
+    try:
+        return parse_guidance_interval(value)
+    except InputError as e:
+        raise click.BadParameter(str(e)) from None
 
 
 def _bar(length: int, label: str):

@@ -196,6 +196,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, help="default sampler steps of the shipped model")
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
     ap.add_argument("--geometry-guidance", type=float, help="default guidance scale of its geometry stream")
+    ap.add_argument("--guidance-interval", metavar="LOW,HIGH",
+                    help="default guidance interval (generate's --guidance-interval; 0,inf: every step)")
     ap.add_argument("--smooth", type=int, help="default within-chart smoothing iterations of generated GIMs")
     ap.add_argument("--smooth-radius", type=int, help="their default window half-size in pixels")
     ap.add_argument("--data", type=Path, help="the convert folder it was trained on (default: the run's data.path)")
@@ -212,6 +214,10 @@ def main(argv: list[str] | None = None) -> None:
                                   ("geometry_guidance", args.geometry_guidance), ("smooth", args.smooth),
                                   ("smooth_radius", args.smooth_radius))
                 if v is not None}
+    if args.guidance_interval is not None:
+        from gimdiff_cli.generate import parse_guidance_interval
+
+        defaults["guidance_interval"] = list(parse_guidance_interval(args.guidance_interval))
     out = ship(args.trained, args.out, defaults=defaults, data=args.data, records=args.synth_captions)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")

@@ -8,7 +8,7 @@ A sampler runs a model `model(x, t) -> prediction` from noise to a clean state:
     x = SAMPLERS["dpmpp_2m"](model, noise, schedule, schedule.sampling_timesteps(25))
 """
 
-from gimdiff_cli.sampling.guidance import guided, rescale_guidance
+from gimdiff_cli.sampling.guidance import guided, rescale_guidance, sigma_interval
 from gimdiff_cli.sampling.samplers import SAMPLERS, denoise, gaussian_noise, sample_ddim, sample_dpmpp_2m
 from gimdiff_cli.sampling.streams import with_geometry_prediction, with_self_condition
 from gimdiff_cli.sampling.schedule import (
@@ -36,6 +36,7 @@ __all__ = [
     "sample_ddim",
     "sample_to_prediction",
     "sampling_schedule",
+    "sigma_interval",
     "sample_dpmpp_2m",
     "timesteps",
     "with_geometry_prediction",

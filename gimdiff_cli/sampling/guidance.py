@@ -2,7 +2,9 @@
 
 The sampler state is (B, C_albedo + C_geometry, h, w); channels [:split] are the albedo stream and
 [split:] the geometry stream. Each stream gets its own guidance scale and is rescaled on its own
-(method notes, section 3). numpy and torch inputs both work; torch is imported only for torch input.
+(method notes, section 3). Guidance may be limited to an interval of noise levels (Kynkaanniemi et al.
+2024): outside it the network runs on the conditional half alone. numpy and torch inputs both work;
+torch is imported only for torch input.
 """
 
 from __future__ import annotations
@@ -72,7 +74,8 @@ def rescale_guidance(guided: Array, cond: Array, phi: float) -> Array:
 
 
 def guided(model: ConditionedModel, *, uncond_cond: tuple[Any, Any], scale: float,
-           geometry_scale: float | None = None, rescale: float = 0.7, split: int) -> Model:
+           geometry_scale: float | None = None, rescale: float = 0.7, split: int,
+           guide_at: Callable[[int], bool] | None = None) -> Model:
     """Classifier-free guidance (Ho & Salimans 2022) with per-stream scales and guidance rescale.
 
     model: `model(x, t, context) -> pred`, the pair network for a batch of any size, with pred in
@@ -85,8 +88,11 @@ def guided(model: ConditionedModel, *, uncond_cond: tuple[Any, Any], scale: floa
     geometry_scale: the same for the geometry stream (channels [split:]); None means `scale`.
     rescale: guidance-rescale phi, applied to each stream separately (0 turns it off).
     split: C_albedo, the number of albedo channels, 1 <= split <= C (split == C: one stream).
+    guide_at: `guide_at(t) -> bool`, whether timestep t is guided (None: every one). An unguided
+        step returns the conditional prediction, from a batch of B rows instead of 2B.
     Returns `guided_model(x, t) -> pred` with the sampler contract. When both scales are 1 the
-    result is the conditional prediction and the model runs on batch B, not 2B.
+    result is the conditional prediction and the model runs on batch B, not 2B. A guided batch
+    is the unconditional rows first, then the conditional ones.
     """
     geometry_scale = scale if geometry_scale is None else geometry_scale
     if split < 1:
@@ -97,6 +103,8 @@ def guided(model: ConditionedModel, *, uncond_cond: tuple[Any, Any], scale: floa
     both = _cat_tree(uncond, cond)
 
     def guided_model(x: Array, t: int) -> Array:
+        if guide_at is not None and not guide_at(t):
+            return model(x, t, cond)
         b, c = x.shape[0], x.shape[1]
         if split > c:
             raise ValueError(f"split {split} is more than the state's {c} channels")
@@ -112,3 +120,20 @@ def guided(model: ConditionedModel, *, uncond_cond: tuple[Any, Any], scale: floa
         return out[0] if len(out) == 1 else _cat(out, axis=1)
 
     return guided_model
+
+
+def sigma_interval(alpha_sigma: Callable[[int], tuple[float, float]], low: float, high: float) -> Callable[[int], bool]:
+    """The `guide_at` of guidance limited to noise levels sigma/alpha in (low, high] (Kynkaanniemi
+    et al. 2024, "Applying guidance in a limited interval": guidance at high noise costs diversity,
+    at low noise it does little). alpha_sigma: `Schedule.alpha_sigma`, t -> (alpha, sigma);
+    sigma/alpha is EDM's sigma, the noise-to-signal ratio (infinite at a zero-SNR schedule's last
+    timestep). high may be math.inf; low 0 and high inf guide every step."""
+    if not 0 <= low < high:
+        raise ValueError(f"guidance interval ({low}, {high}]: want 0 <= low < high")
+
+    def guide_at(t: int) -> bool:
+        alpha, sigma = alpha_sigma(t)
+        ratio = sigma / alpha if alpha > 0 else float("inf")
+        return low < ratio <= high
+
+    return guide_at

@@ -28,15 +28,24 @@ SelfConditionedModel = Callable[[Any, int, Any, Any], Any]  # (x, t, context, ge
 def with_self_condition(model: SelfConditionedModel, split: int) -> ConditionedModel:
     """`model(x, t, context, condition) -> pred`, a self-conditioned pair -> `model(x, t, context)`
     that passes each call the geometry channels [split:] of the previous call's prediction (None,
-    read as zeros, on the first call or when the batch size changes). Keeps state: one per sampling
-    run. For samplers that call the model once per step (DDIM, DPM-Solver++ 2M), as Chen et al.
-    2022 sample."""
+    read as zeros, on the first call). Keeps state: one per sampling run. For samplers that call
+    the model once per step (DDIM, DPM-Solver++ 2M), as Chen et al. 2022 sample.
+
+    Guidance limited to an interval (guidance.py) switches between a guided batch of 2B rows
+    (unconditional, then conditional) and the B conditional rows: going 2B -> B keeps the
+    conditional half's predictions, B -> 2B gives both halves the conditional ones (the only
+    previous prediction there is). Any other change of batch size starts again from zeros."""
     last: dict[str, Any] = {}
 
     def conditioned(x: Any, t: int, context: Any) -> Any:
-        previous = last.get("geometry")
-        if previous is not None and previous.shape[0] != x.shape[0]:
-            previous = None
+        previous, b = last.get("geometry"), x.shape[0]
+        if previous is not None and previous.shape[0] != b:
+            if previous.shape[0] == 2 * b:
+                previous = previous[b:]
+            elif 2 * previous.shape[0] == b:
+                previous = _cat([previous, previous], axis=0)
+            else:
+                previous = None
         pred = model(x, t, context, previous)
         geometry = pred[:, split:]
         last["geometry"] = geometry.clone() if _is_torch(geometry) else geometry.copy()
