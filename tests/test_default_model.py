@@ -107,6 +107,30 @@ def test_a_model_trained_on_slot_layouts_carries_its_templates(shipped, tmp_path
         assert card.data["layout"]["kind"] == "slots" and slot_templates(card).read_text() == '{"box": []}'
 
 
+def test_defaults_only_changes_the_defaults_of_both_forms_and_nothing_else(shipped, tmp_path):
+    import shutil
+
+    from gimdiff_cli.model_card import read_card
+    from gimdiff_cli.models.default import main
+
+    out = tmp_path / "ship"
+    shutil.copytree(shipped["ship"], out, symlinks=True)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    main(["--defaults-only", "--out", str(out), "--guidance-interval", "1,5.42", "--steps", "7"])
+    changed = {p for p in before if p.read_bytes() != before[p]}
+    assert changed == {out / f / n for f in ("torch", "onnx") for n in ("gimdiff_bundle.json", "model_card.json")}
+    for form in ("torch", "onnx"):
+        index = json.loads((out / form / "gimdiff_bundle.json").read_text())
+        old = json.loads(before[out / form / "gimdiff_bundle.json"])
+        assert index["defaults"] == {**old["defaults"], "guidance_interval": [1.0, 5.42], "steps": 7}
+        assert {k: v for k, v in index.items() if k != "defaults"} == {k: v for k, v in old.items() if k != "defaults"}
+        assert read_card(out / form).data["defaults"] == index["defaults"]
+    with pytest.raises(SystemExit):
+        main(["--defaults-only", "--out", str(out)])  # nothing to set
+    with pytest.raises(SystemExit):
+        main([str(shipped["trained"]), "--defaults-only", "--out", str(out), "--steps", "3"])
+
+
 def test_torch_and_onnx_forms_generate_the_same_object(shipped, tmp_path):
     gims = {}
     for form in ("onnx", "torch"):

@@ -12,12 +12,14 @@ encoder (most of the size) is stored once. The two forms hold bit-identical weig
 values), so they generate the same objects up to float32 rounding.
 
     python -m gimdiff_cli.models.default RUN_DIR/model [--out gimdiff_cli/assets/default_model]
-        [--data GIMS_DIR] [--synth-captions captions.jsonl] [--card-only]
+        [--data GIMS_DIR] [--synth-captions captions.jsonl] [--card-only | --defaults-only]
 
 makes the folder from a trained torch bundle (`gimdiff train configs/default.yaml`). The card is made
 from the data the run trained on (RUN_DIR/config.json's data.path, or --data) and, for categories and
 colours, synth's captions.jsonl (default: default_data's layout, DATA/../synth/captions.jsonl).
-`--card-only` rewrites only the cards of an existing folder, leaving its weights as they are.
+`--card-only` rewrites only the cards of an existing folder, leaving its weights as they are;
+`--defaults-only` (no RUN_DIR/model) changes only the generation defaults of both forms' indexes and
+cards, for a sampling setting chosen after shipping.
 """
 
 from __future__ import annotations
@@ -117,6 +119,29 @@ def ship(trained: str | os.PathLike, out: str | os.PathLike = ASSETS, progress=p
     return out
 
 
+def set_defaults(out: str | os.PathLike, defaults: dict) -> list[Path]:
+    """Change the generation defaults of each form of the default-model folder `out`, in its index
+    and its model card, and nothing else -> the indexes written. Each form's two files are written
+    together (atomic_write_files)."""
+    from exporters.atomic import atomic_write_files
+    from gimdiff_cli.bundle_index import INDEX
+    from gimdiff_cli.model_card import INDEX_KEY
+
+    written = []
+    for form in FORMS:
+        bundle = Path(out) / form
+        index = read_json_object(bundle / INDEX)
+        index["defaults"] = dict(sorted({**index.get("defaults", {}), **defaults}.items()))
+        files = {bundle / INDEX: json.dumps(index, indent=2, sort_keys=True).encode()}
+        if index.get(INDEX_KEY):
+            card_path = bundle / str(index[INDEX_KEY])
+            card = read_json_object(card_path)
+            files[card_path] = (json.dumps({**card, "defaults": index["defaults"]}, indent=2) + "\n").encode()
+        atomic_write_files(files)
+        written.append(bundle / INDEX)
+    return written
+
+
 def run_data(trained: str | os.PathLike) -> Path:
     """The data folder the run that wrote `trained` (RUN_DIR/model) trained on: RUN_DIR/config.json's
     data.path."""
@@ -191,7 +216,8 @@ def folder_size(path: Path) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Make the embedded default model from a trained torch bundle.")
-    ap.add_argument("trained", type=Path, help="RUN_DIR/model of `gimdiff train configs/default.yaml`")
+    ap.add_argument("trained", type=Path, nargs="?",
+                    help="RUN_DIR/model of `gimdiff train configs/default.yaml` (not with --defaults-only)")
     ap.add_argument("--out", type=Path, default=ASSETS)
     ap.add_argument("--steps", type=int, help="default sampler steps of the shipped model")
     ap.add_argument("--guidance", type=float, help="default guidance scale of the shipped model")
@@ -204,7 +230,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--synth-captions", type=Path, help="synth's captions.jsonl for the card's categories and "
                     "colours (default: DATA/../synth/captions.jsonl)")
     ap.add_argument("--card-only", action="store_true", help="rewrite only the model cards of --out")
+    ap.add_argument("--defaults-only", action="store_true",
+                    help="change only the generation defaults given (--steps, --guidance, ...) of --out")
     args = ap.parse_args(argv)
+    if (args.trained is None) != args.defaults_only:
+        ap.error("give RUN_DIR/model, or --defaults-only without it")
     if args.card_only:
         data = args.data or run_data(args.trained)
         for path in write_cards(args.out, training_objects(data, args.synth_captions), data=data):
@@ -218,6 +248,12 @@ def main(argv: list[str] | None = None) -> None:
         from gimdiff_cli.generate import parse_guidance_interval
 
         defaults["guidance_interval"] = list(parse_guidance_interval(args.guidance_interval))
+    if args.defaults_only:
+        if not defaults:
+            ap.error("--defaults-only: give the defaults to set (--steps, --guidance, ...)")
+        for path in set_defaults(args.out, defaults):
+            print(path)
+        return
     out = ship(args.trained, args.out, defaults=defaults, data=args.data, records=args.synth_captions)
     for part in sorted(p for p in out.iterdir() if p.is_dir()):
         print(f"{part}: {folder_size(part) / 2**20:.1f} MiB")
