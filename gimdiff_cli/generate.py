@@ -83,8 +83,12 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
     geometry_scale = req.geometry_guidance if req.geometry_guidance is not None else defaults.get("geometry_guidance")
     rescale = req.guidance_rescale if req.guidance_rescale is not None else defaults.get("guidance_rescale", 0.7)
-    interval = guidance_interval(req.guidance_interval if req.guidance_interval is not None
-                                 else defaults.get("guidance_interval"))
+    try:
+        interval = guidance_interval(defaults.get("guidance_interval"))
+    except InputError as e:  # a bundle's default: name the bundle
+        raise InputError(f"{getattr(backend, 'path', 'the model')}: defaults: {e}") from None
+    if req.guidance_interval is not None:
+        interval = guidance_interval(req.guidance_interval)
     resolution = req.resolution or defaults.get("resolution", 768)
     sampler = SAMPLERS[req.sampler or defaults.get("sampler", "dpmpp_2m")]
     factor = backend.scale_factor

@@ -98,6 +98,12 @@ def test_the_guidance_interval_comes_from_the_request_or_the_bundle(bundle):
     assert np.array_equal(override.albedo, everywhere.albedo) and np.array_equal(override.xyz, everywhere.xyz)
     with pytest.raises(InputError, match="guidance interval"):
         generate(backend, GenerateRequest(guidance_interval=(2.0, 1.0), **req))
+    backend.settings["defaults"]["guidance_interval"] = "wide"
+    try:
+        with pytest.raises(InputError, match="defaults: guidance interval 'wide'"):
+            generate(backend, GenerateRequest(**req))
+    finally:
+        del backend.settings["defaults"]["guidance_interval"]
 
 
 def _force_mask(bundle_path, sign: float):
