@@ -25,7 +25,10 @@ with squared distances (PointFlow). 1-NNA (50 % ideal), COV (higher is better) a
 Chamfer between two samples over that between two references (1 ideal; a model that makes one
 shape a category scores near 0, which COV and 1-NNA would confuse with poor fidelity). Mesh statistics on the
 normalised mesh: speck share (area in pieces under 1 % of the object), long-face share (area in
-faces with an edge over 0.1), mean angle between adjacent faces' normals, mask components.
+faces with an edge over 0.1), mean angle between adjacent faces' normals, mask components; and
+on the point cloud (references too) the detached share: points in pieces apart in space from the
+largest one (`shape_metrics.detached_share`: a shade floating over its pole, a trunk under its
+crown), which Chamfer on a few thousand points hardly sees.
 
 Round trip (torch bundle; the default ONNX model's torch form): the references' GIMs as training
 feeds them to the VAEs, encoded to the posterior mean and decoded (no latent scaling), turned back
@@ -165,7 +168,13 @@ def score_gim(gim, settings: dict, points: int, seed: int) -> tuple[np.ndarray |
     v, f, part = soup(mesh)
     stats = sm.mesh_statistics(v, f, part) if len(f) else {"speck": math.nan, "long": math.nan, "angle": math.nan}
     stats["components"] = sm.mask_components(gim.mask)
-    return cloud(v, f, points, seed), stats, mesh
+    points = cloud(v, f, points, seed)
+    stats["detached"] = detached(points)
+    return points, stats, mesh
+
+
+def detached(points: np.ndarray | None) -> float:
+    return math.nan if points is None else sm.detached_share(points)
 
 
 # -- the three sets -----------------------------------------------------------------------------
@@ -182,7 +191,8 @@ def references(sets, points: int) -> dict:
             corners = load_mesh(glb).corners
             clouds.append(cloud(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3), points, k))
             comps.append(sm.mask_components(load_gim(npz).mask))
-        out[c] = {"clouds": clouds, "stats": [{"components": n} for n in comps], "glb": [g for g, _ in items]}
+        out[c] = {"clouds": clouds, "stats": [{"components": n, "detached": detached(x)} for n, x in zip(comps, clouds)],
+                  "glb": [g for g, _ in items]}
     return out
 
 
@@ -317,7 +327,8 @@ def components_within(results: dict) -> dict[str, int]:
             for name in ("samples", "floor")}
 
 
-HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "spread", "speck share", "long-face share", "face angle (deg)", "mask components"]
+HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "spread", "speck share", "long-face share", "face angle (deg)",
+          "mask components", "detached share"]
 
 
 def rows_for(entry: dict) -> list[list]:
@@ -325,8 +336,9 @@ def rows_for(entry: dict) -> list[list]:
     for name in ("samples", "floor"):
         e = entry[name]
         rows.append([name, pct(e["1-NNA"]), pct(e["COV"]), num(1e3 * e["MMD"]), num(e["spread"]), pct(e["speck"]), pct(e["long"]),
-                     num(e["angle"], 1), num(e["components"], 1)])
-    rows.append(["references", "", "", "", "", "", "", "", num(entry["references"]["components"], 1)])
+                     num(e["angle"], 1), num(e["components"], 1), pct(e["detached"])])
+    r = entry["references"]
+    rows.append(["references", "", "", "", "", "", "", "", num(r["components"], 1), pct(r["detached"])])
     return rows
 
 

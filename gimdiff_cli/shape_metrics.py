@@ -12,6 +12,7 @@ centred on its bounding-box centre and scaled so that its longest bounding-box s
 | `mmd`, `coverage`, `one_nna` | Chamfer matrices                     | float (MMD in squared units; COV and 1-NNA as fractions) |
 | `weld`                   | vertices (V, 3), faces (F, 3)            | faces (F, 3) on welded vertex ids       |
 | `speck_share`, `long_face_share`, `mean_face_angle` | a normalised face soup | float             |
+| `detached_share`         | (N, 3) surface samples                   | float, share of points apart from the largest piece |
 | `mask_components`        | (H, W) bool                              | int                                     |
 | `neighbour_spacing`      | xyz (H, W, 3), mask, chart               | float                                   |
 | `pixel_areas`            | xyz (H, W, 3), mask, chart               | (H, W) 3D area each pixel stands for    |
@@ -191,6 +192,30 @@ def speck_share(vertices: np.ndarray, faces: np.ndarray, threshold: float = 0.01
     comp = face_components(weld(vertices, faces, tol))
     per = np.bincount(comp, weights=area)
     return float(per[per < threshold * total].sum() / total)
+
+
+def detached_share(points: np.ndarray, gap: float = 3.0, min_piece: float = 0.01) -> float:
+    """Share (0..1) of a surface's sample points that lie in pieces apart from its largest one: a
+    lamp shade floating over its pole, a trunk under (not in) its crown. Pieces are the clusters of
+    points linked when closer than `gap` times the cloud's median nearest-neighbour distance (the
+    sampling's own scale, so any density works); pieces of under `min_piece` of the points are
+    not counted (random sampling leaves stray points on sparse stretches). points: (N, 3) area-
+    uniform samples (`sample_surface`), N >= 2. Unlike `speck_share`, which follows mesh
+    connectivity, this sees gaps in space: two charts that touch count as one piece."""
+    points = np.asarray(points, np.float64)
+    if len(points) < 2:
+        raise ValueError(f"detached_share needs at least 2 points, got {len(points)}")
+    tree = cKDTree(points)
+    nearest = tree.query(points, k=2)[0][:, 1]
+    radius = gap * float(np.median(nearest))
+    if radius <= 0:  # more than half the points coincide: one piece
+        return 0.0
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    n = len(points)
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    sizes = np.bincount(connected_components(graph, directed=False)[1])
+    counted = sizes[sizes >= min_piece * n]
+    return float((counted.sum() - counted.max()) / n) if len(counted) else 0.0
 
 
 def long_face_share(vertices: np.ndarray, faces: np.ndarray, max_edge: float = 0.1) -> float:

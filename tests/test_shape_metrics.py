@@ -141,6 +141,27 @@ def test_speck_share_joins_pieces_through_welded_vertices():
     assert sm.speck_share(moved, f2, threshold=0.5) == pytest.approx(1 / 16)
 
 
+def test_detached_share_sees_gaps_in_space_not_mesh_pieces():
+    # A pole under a shade, both sampled by area: touching, one piece; lifted 0.2 apart, the pole
+    # (its share of the points) is detached. Two touching charts count as one piece.
+    shade_v, shade_f = grid(9, 1.0)  # area 1, in y = 0
+    pole_v, pole_f = grid(2, 0.3)  # area 0.09 in the XZ plane, turned upright below the shade
+    pole_v = pole_v[:, [0, 2, 1]] * [1, -1, 1] + [0.45, 0, 0.45]
+    f = np.concatenate([shade_f, pole_f + len(shade_v)])
+    touching = sm.sample_surface(np.concatenate([shade_v, pole_v]), f, 4096, seed=1)
+    lifted = sm.sample_surface(np.concatenate([shade_v, pole_v - [0, 0.2, 0]]), f, 4096, seed=1)
+    on_pole = np.mean(lifted[:, 1] < -0.1)
+    assert sm.detached_share(touching) == 0.0
+    # (a few pole points on its edges fall in stray clusters under min_piece: not counted)
+    assert on_pole > 0.05 and sm.detached_share(lifted) == pytest.approx(on_pole, rel=0.1)
+    # pieces under min_piece of the points do not count; nor does the density of the sampling
+    assert sm.detached_share(lifted, min_piece=0.5) == 0.0
+    sparse = sm.sample_surface(np.concatenate([shade_v, pole_v - [0, 0.2, 0]]), f, 1024, seed=2)
+    assert sm.detached_share(sparse) == pytest.approx(np.mean(sparse[:, 1] < -0.1), rel=0.1)
+    with pytest.raises(ValueError, match="at least 2 points"):
+        sm.detached_share(np.zeros((1, 3)))
+
+
 def test_face_angle_flat_and_folded():
     v, f = grid(5, 1.0)
     assert sm.mean_face_angle(v, f) == pytest.approx(0.0, abs=1e-6)
