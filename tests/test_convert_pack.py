@@ -438,7 +438,10 @@ def subdivided(tri: np.ndarray, ids: np.ndarray, times: int) -> tuple[np.ndarray
 def test_shape_packing_time() -> None:
     tri, ids, sizes = shaped_charts(500, 12, "mix")
     tri, ids = subdivided(tri, ids, 2)  # 20,000 triangles, a little over a real mesh's 15,000
-    start = time.perf_counter()
+    # CPU time of this process (all its threads), not wall time: a guard against a slower
+    # algorithm, which other processes on a busy machine must not trip (wall time 3.6 s was seen
+    # beside a training run, for about 0.2 s of work).
+    start = time.process_time()
     pack_charts(sizes, 512, triangles=tri, chart_of_triangle=ids)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 2.0, f"500 charts, {len(tri)} triangles took {elapsed:.2f} s"  # about 0.2 s; loose
+    elapsed = time.process_time() - start
+    assert elapsed < 2.0, f"500 charts, {len(tri)} triangles took {elapsed:.2f} s of CPU"  # about 0.2 s; loose
