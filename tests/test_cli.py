@@ -188,7 +188,6 @@ def test_generate_takes_smoothing_from_the_bundle_unless_given(tmp_path, monkeyp
     assert seen == [(3, 5), (0, 5), (1, 3)]
 
 
-
 def test_generate_takes_a_guidance_interval(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
