@@ -83,12 +83,13 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     scale = req.guidance if req.guidance is not None else defaults.get("guidance", 7.5)
     geometry_scale = req.geometry_guidance if req.geometry_guidance is not None else defaults.get("geometry_guidance")
     rescale = req.guidance_rescale if req.guidance_rescale is not None else defaults.get("guidance_rescale", 0.7)
-    try:
-        interval = guidance_interval(defaults.get("guidance_interval"))
-    except InputError as e:  # a bundle's default: name the bundle
-        raise InputError(f"{getattr(backend, 'path', 'the model')}: defaults: {e}") from None
     if req.guidance_interval is not None:
         interval = guidance_interval(req.guidance_interval)
+    else:
+        try:
+            interval = guidance_interval(defaults.get("guidance_interval"))
+        except InputError as e:  # a bundle's default: name the bundle
+            raise InputError(f"{getattr(backend, 'path', 'the model')}: defaults: {e}") from None
     resolution = req.resolution or defaults.get("resolution", 768)
     sampler = SAMPLERS[req.sampler or defaults.get("sampler", "dpmpp_2m")]
     factor = backend.scale_factor
@@ -130,7 +131,7 @@ def generate(backend, req: GenerateRequest, progress: Callable[[int, int], None]
     common = {"steps": steps, "guidance": scale,
               "geometry_guidance": scale if geometry_scale is None else geometry_scale}
     if interval is not None:
-        common["guidance_interval"] = [interval[0], None if math.isinf(interval[1]) else interval[1]]
+        common["guidance_interval"] = list(_unbounded_as_none(*interval))
     gims = [to_gim(albedo[k], geometry[k], azimuth, min_chart_pixels=min_pixels,
                    meta={"source": "gimdiff generate", "prompt": items[k // n].text, "negative": items[k // n].negative,
                          "seed": items[k // n].seed, "sample": k % n, **common})
@@ -163,8 +164,13 @@ def parse_guidance_interval(text: str) -> tuple[float, float | None]:
         low, high = float(parts[0]), float(parts[1])
     except ValueError:
         raise InputError(f"guidance interval {text!r}: want LOW,HIGH (HIGH inf for no upper bound)") from None
-    interval = guidance_interval((low, high))
-    return (0.0, None) if interval is None else (interval[0], None if math.isinf(interval[1]) else interval[1])
+    guidance_interval((low, high))  # checks it
+    return _unbounded_as_none(low, high)
+
+
+def _unbounded_as_none(low: float, high: float) -> tuple[float, float | None]:
+    """(low, high) with an infinite high written None, as JSON and requests hold it."""
+    return low, None if math.isinf(high) else high
 
 
 def _encode(backend, texts: list[str], n: int):
