@@ -815,3 +815,18 @@ def test_mesh_of_slivers_without_uvs_is_no_internal_error(tmp_path):
         warnings.simplefilter("error", RuntimeWarning)  # no NaN is welded, cast or packed on the way
         with pytest.raises(InputError, match="no face has a non-zero area"):
             convert_mesh(path, resolution=32)
+
+
+def test_sliver_beside_real_faces_is_degenerate_and_never_reaches_xatlas(tmp_path, monkeypatch):
+    """A face without UVs thinner than charts.SLIVER_ASPECT of its length counts as degenerate
+    before xatlas is called, so xatlas only ever sees faces it can chart."""
+    import gimdiff_cli.convert.charts as charts
+
+    handed = []
+    real_unwrap = charts._xatlas_uvs
+    monkeypatch.setattr(charts, "_xatlas_uvs", lambda corners, pos_id: handed.append(len(corners)) or real_unwrap(corners, pos_id))
+    path = _obj(tmp_path, QUAD_V + ["3 0 0", "4 0 0", "3.5 1e-6 0"], ["1 2 3", "1 3 4", "5 6 7"])
+    res = convert_mesh(path, resolution=32)
+    assert handed == [2], "the quad's two faces alone go to xatlas"
+    assert res.report["degenerate_faces"] == 1
+    assert res.gim.valid_pixels > 0

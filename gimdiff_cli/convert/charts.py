@@ -37,6 +37,11 @@ MIN_UV_AREA = 1e-12
 # A chart stretched by more than 4x (relative to itself) over this share of its area is split
 # into bands of similar stretch.
 _NONUNIFORM = 0.1
+# Faces without UVs whose height is under this share of their longest edge are not handed to
+# xatlas: in float32 it can neither chart nor pack them (all-sliver input comes back NaN), and at
+# any image resolution they cover no pixel (1e-5 of a unit-box-long edge is 1/50 of a pixel at
+# 2048 px). They count as degenerate, like zero-area faces.
+SLIVER_ASPECT = 1e-5
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,11 +108,13 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
         key = mesh.material[hand_faces].astype(np.int64) * 64 + bands
         hand_labels = _chart_labels(pos_id[hand_faces], mesh.uv[hand_faces], key)
     parts = [(hand_faces, hand_labels, mesh.uv[hand_faces], True)]
+    sliver = _sliver_faces(mesh.corners, area3)
+    keep &= has_uv | ~sliver
     auto_faces = np.flatnonzero(keep & ~has_uv)
     if len(auto_faces):
         auto_uv = _xatlas_uvs(mesh.corners[auto_faces], pos_id[auto_faces])
-        # xatlas gives NaN UVs when all it is handed are slivers (a 94-part camera's trim): such
-        # faces carry no parameterisable area at any resolution, so they count as degenerate.
+        # Should xatlas still answer NaN for a face (as it did for a 94-part camera's sliver trim
+        # before SLIVER_ASPECT kept those out), the face counts as degenerate.
         unusable = ~np.isfinite(auto_uv).all(axis=(1, 2))
         if unusable.any():
             keep[auto_faces[unusable]] = False
@@ -291,6 +298,13 @@ def _orient_and_scale(uv: np.ndarray, chart: np.ndarray, area3: np.ndarray, num_
     scale = np.sqrt(a3 / np.maximum(uv_area, 1e-300))
     coords *= scale[chart][:, None, None]
     return coords, mirrored
+
+
+def _sliver_faces(corners: np.ndarray, area3: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces (F, 3, 3) whose height over their longest edge is under SLIVER_ASPECT
+    (area3: (F,) their 3D areas)."""
+    longest = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    return 2.0 * area3 < SLIVER_ASPECT * longest ** 2
 
 
 def _xatlas_uvs(corners: np.ndarray, pos_id: np.ndarray) -> np.ndarray:
