@@ -1,8 +1,13 @@
 import json
+import multiprocessing
 import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
+import pytest
 import trimesh
 
 from conftest import REPO
@@ -30,7 +35,8 @@ def test_batch_converts_records_failures_and_resumes(tmp_path):
     src = make_folder(tmp_path / "in")
     out = tmp_path / "out"
     (tmp_path / "caps.csv").write_text("id,caption\na/cube,a red cube\na/cube,a box\nball,a ball\n")
-    done = cli("convert", src, "-o", out, "--resolution", "64", "--workers", "2", "--captions", tmp_path / "caps.csv")
+    done = cli("convert", src, "-o", out, "--resolution", "64", "--workers", "2", "--captions", tmp_path / "caps.csv",
+               "--timeout", "120")
     assert done.returncode == 1, done.stderr  # one input failed
     assert "Traceback" not in done.stderr
     rows = {r["source"]: r for r in map(json.loads, (out / "manifest.jsonl").read_text().splitlines())}
@@ -123,3 +129,84 @@ def test_kill_leaves_only_whole_files(tmp_path):
     run_batch(src, out, resolution=32)
     assert not [p for p in out.iterdir() if p.name.startswith(".")], "stale temporaries removed"
     assert len(read_manifest(out)) == 30
+
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the workers are forked (and die with their parent) on Linux")
+
+
+@linux_only
+def test_a_hung_or_killed_input_is_recorded_and_the_batch_goes_on(tmp_path, monkeypatch):
+    """Every input converts in a child process: one that hangs past the time limit is stopped,
+    one whose process is killed (a crash in a C library, the out-of-memory killer) is recorded
+    with the signal, and the others convert in fresh processes."""
+    import gimdiff_cli.convert.pipeline as pipeline
+
+    real = pipeline.convert_mesh
+
+    def misbehaving(path, **kw):
+        if Path(path).name == "hang.glb":
+            time.sleep(3600)
+        if Path(path).name == "killed.glb":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(path, **kw)
+
+    monkeypatch.setattr(pipeline, "convert_mesh", misbehaving)  # forked workers inherit it
+    src = tmp_path / "in"
+    for name in ("a", "hang", "killed", "z"):
+        save(quad(), src / f"{name}.glb")
+    start = time.monotonic()
+    summary = run_batch(src, tmp_path / "out", resolution=32, workers=2, timeout=3)
+    assert time.monotonic() - start < 60
+    rows = {r["source"]: r for r in summary.rows}
+    assert rows["a.glb"]["status"] == rows["z.glb"]["status"] == "ok"
+    assert rows["hang.glb"]["status"] == "error" and rows["hang.glb"]["seconds"] >= 3
+    assert rows["hang.glb"]["reason"] == f"{src / 'hang.glb'}: timed out after 3 s (stopped)"
+    assert rows["killed.glb"]["reason"] == f"{src / 'killed.glb'}: the converting process died (signal SIGKILL)"
+    assert (summary.ok, summary.errors, summary.exit_code) == (2, 2, 1)
+    assert not multiprocessing.active_children(), "no worker outlives the batch"
+    assert read_manifest(tmp_path / "out")["hang.glb"]["status"] == "error"
+
+
+@linux_only
+def test_a_worker_dies_with_a_killed_batch(tmp_path):
+    src = tmp_path / "in"
+    save(quad(), src / "hang.glb")
+    pid_file = tmp_path / "worker.pid"
+    code = f"""
+import os, time
+from pathlib import Path
+import gimdiff_cli.convert.pipeline as pipeline
+def hang(path, **kw):
+    Path({str(pid_file)!r}).write_text(str(os.getpid()))
+    time.sleep(3600)
+pipeline.convert_mesh = hang
+from gimdiff_cli.convert.batch import run_batch
+run_batch(Path({str(src)!r}), Path({str(tmp_path / "out")!r}), resolution=32)
+"""
+    batch = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(REPO)})
+    deadline = time.time() + 60
+    while not pid_file.is_file() and time.time() < deadline:
+        time.sleep(0.05)
+    worker = int(pid_file.read_text())
+    batch.kill()
+    batch.wait()
+    deadline = time.time() + 10
+    while _running(worker) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not _running(worker), "the hung worker went with its batch"
+
+
+def test_the_command_default_time_limit_is_the_batch_default():
+    from gimdiff_cli.cli.convert import convert
+    from gimdiff_cli.convert.batch import DEFAULT_TIMEOUT
+
+    assert next(p.default for p in convert.params if p.name == "timeout") == DEFAULT_TIMEOUT
+
+
+def _running(pid: int) -> bool:
+    """True while `pid` exists and is not a zombie (an orphan's parent may not reap it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"

@@ -26,16 +26,19 @@ from gimdiff_cli.cli._output import message, output_suffix, parse_shard, written
 @click.option("--shard", default=None, callback=parse_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
 @click.option("--captions", type=click.Path(exists=True, dir_okay=False),
               help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
+@click.option("--timeout", default=600.0,  # convert.batch.DEFAULT_TIMEOUT (a test keeps them equal) show_default=True, type=click.FloatRange(0),
+              help="Seconds an input of a folder may take before it is stopped and recorded as failed (0: no limit).")
 @click.option("--chart-gap", default=2, show_default=True, type=click.IntRange(1, 64),
               help="Empty pixels between charts (training data for a model of latent factor f: f).")
 def convert(mesh, output, resolution, preview, explode, report, min_manual_uv, workers, shard, captions,
-            chart_gap) -> None:
+            timeout, chart_gap) -> None:
     """Convert a textured mesh (GLB, glTF, OBJ, PLY, ...) into a geometry image, charts taken
     from its own UV atlas; or every mesh under a folder, writing OUTDIR/manifest.jsonl."""
     if Path(mesh).is_dir():
         if preview:
             raise click.BadParameter("--preview takes one mesh, not a folder", param_hint="--preview")
-        _convert_folder(Path(mesh), Path(output), resolution, workers, shard, captions, report, min_manual_uv, chart_gap)
+        _convert_folder(Path(mesh), Path(output), resolution, workers, shard, captions, report, min_manual_uv, chart_gap,
+                        timeout or None)
         return
     if Path(output).suffix.lower() != ".npz":
         raise click.BadParameter(f"{output}: want a file ending in .npz", param_hint="-o")
@@ -63,7 +66,7 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
     written(paths)
 
 
-def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv, gap) -> None:
+def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv, gap, timeout) -> None:
     from gimdiff_cli.convert.batch import MANIFEST, run_batch
 
     def progress(n: int, total: int, row: dict) -> None:
@@ -72,7 +75,7 @@ def _convert_folder(root, outdir, resolution, workers, shard, captions, report, 
 
     summary = run_batch(root, outdir, resolution=resolution, workers=workers, shard=shard,
                         captions=Path(captions) if captions else None, report=report,
-                        min_manual_uv=min_manual_uv, progress=progress, gap=gap)
+                        min_manual_uv=min_manual_uv, progress=progress, gap=gap, timeout=timeout)
     message(f"{summary.ok} converted, {summary.skipped} skipped, {summary.errors} failed, "
             f"{summary.already_done} already done -> {outdir / MANIFEST}")
     written([row["output"] for row in summary.rows if row["status"] == "ok"] + [outdir / MANIFEST])

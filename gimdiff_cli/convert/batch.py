@@ -10,6 +10,11 @@ reads it and skips every input whose row says ok and whose output exists. Output
 input tree (`a/chair.glb` -> `OUTDIR/a/chair.npz`) so that equal names in different folders
 never collide.
 
+Every input is converted in a child process (`--workers` of them, each reused for input after
+input): an input that runs past `--timeout` seconds (xatlas has been seen to hang on real meshes)
+or takes its process down (a crash in a C library, the kernel's out-of-memory killer) becomes an
+error row naming the file and why, and the batch goes on in a fresh process.
+
 Sharding: `--shard I/N` keeps the inputs whose relative path hashes (SHA-1) to I modulo N, so
 the N jobs of a cluster array split any folder without coordination, and adding files to the
 folder never moves an existing file to another shard.
@@ -20,10 +25,14 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import multiprocessing
 import os
+import signal
+import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections import deque
 from dataclasses import dataclass, field
+from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Callable
 
@@ -32,6 +41,9 @@ from gimdiff_cli.jsonfile import last_rows
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 MANIFEST = "manifest.jsonl"
+# Seconds an input may take before its process is stopped: the slowest shared mesh converts at
+# 768 px in a few seconds here, and a 2,000,000-face mesh in about a minute.
+DEFAULT_TIMEOUT = 600.0
 
 
 @dataclass
@@ -149,9 +161,10 @@ def convert_one(task: tuple[str, str, str, int, float, bool, int]) -> dict:
 def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int = 1,
               shard: tuple[int, int] = (0, 1), captions: Path | None = None, report: bool = False,
               min_manual_uv: float = 0.0, progress: Callable[[int, int, dict], None] | None = None,
-              gap: int | None = None) -> BatchSummary:
+              gap: int | None = None, timeout: float | None = DEFAULT_TIMEOUT) -> BatchSummary:
     """Convert every mesh under `root` into `outdir` (module docstring); returns the counts.
-    gap: empty pixels between charts (None: convert_mesh's default)."""
+    gap: empty pixels between charts (None: convert_mesh's default); timeout: seconds (wall
+    clock) an input may take before it is stopped and recorded as failed (None: no limit)."""
     from gimdiff_cli.convert.pipeline import GAP_PIXELS
 
     from exporters.atomic import remove_stale_temporaries
@@ -172,7 +185,7 @@ def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int =
         tasks.append((str(src), rel, str(out), resolution, min_manual_uv, report, GAP_PIXELS if gap is None else gap))
     manifest = os.open(outdir / MANIFEST, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     try:
-        for n, row in enumerate(_run(tasks, workers), 1):
+        for n, row in enumerate(_run(tasks, workers, timeout), 1):
             key = str(Path(row["source"]).with_suffix(""))
             found = caps.get(key) or caps.get(Path(key).name)
             if found:
@@ -188,17 +201,96 @@ def run_batch(root: Path, outdir: Path, *, resolution: int = 768, workers: int =
     return summary
 
 
-def _run(tasks: list, workers: int):
-    if workers <= 1 or len(tasks) <= 1:
-        for t in tasks:
-            yield convert_one(t)
-        return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(convert_one, t) for t in tasks]
+def _run(tasks: list, workers: int, timeout: float | None):
+    """The manifest rows of `tasks` as they finish, each converted by one of `workers` child
+    processes (module docstring: time limit, crashes)."""
+    pending, busy, idle = deque(tasks), {}, []
+    try:
+        while pending or busy:
+            while pending and len(busy) < workers:
+                worker = idle.pop() if idle else _Worker()
+                worker.start(pending.popleft())
+                busy[worker.conn] = worker
+            first_due = None if timeout is None else max(0.0, min(w.started for w in busy.values()) + timeout - time.monotonic())
+            for conn in wait(list(busy), timeout=first_due):
+                worker = busy.pop(conn)
+                try:
+                    row = conn.recv()
+                except (EOFError, OSError):  # the process is gone: a crash or a kill from outside
+                    yield _error_row(worker.task, f"the converting process died ({worker.stop()})", worker.seconds)
+                else:
+                    idle.append(worker)
+                    yield row
+            for conn, worker in list(busy.items()):
+                if timeout is not None and worker.seconds >= timeout:
+                    del busy[conn]
+                    seconds = worker.seconds
+                    worker.stop()
+                    yield _error_row(worker.task, f"timed out after {timeout:g} s (stopped)", seconds)
+    finally:
+        for worker in [*busy.values(), *idle]:
+            worker.stop()
+
+
+class _Worker:
+    """A child process that converts the tasks sent down its pipe, one at a time."""
+
+    def __init__(self):
+        # fork where it is safe and cheap (the child has every module already imported); spawn elsewhere
+        ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_serve, args=(child,), daemon=True)
+        self.process.start()
+        child.close()
+        self.task, self.started = None, 0.0
+
+    def start(self, task: tuple) -> None:
+        self.task, self.started = task, time.monotonic()
+        self.conn.send(task)
+
+    @property
+    def seconds(self) -> float:
+        return time.monotonic() - self.started
+
+    def stop(self) -> str:
+        """End the process (at once) -> how it ended, for a manifest row."""
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join()
+        self.conn.close()
+        code = self.process.exitcode
+        if code is not None and code < 0:
+            try:
+                return f"signal {signal.Signals(-code).name}"
+            except ValueError:  # a real-time signal has no name
+                return f"signal {-code}"
+        return f"exit code {code}"
+
+
+def _serve(conn) -> None:
+    """A worker's loop: convert_one for every task received, until the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops the batch
+    _die_with_parent()
+    while True:
         try:
-            for f in as_completed(futures):
-                yield f.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        conn.send(convert_one(task))
+
+
+def _die_with_parent() -> None:
+    """On Linux, have the kernel kill this process when its parent dies (a hung conversion must
+    not outlive a killed batch)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+
+def _error_row(task: tuple, why: str, seconds: float) -> dict:
+    src, rel = task[0], task[1]
+    return {"source": rel, "output": None, "status": "error", "reason": f"{src}: {why}", "seconds": round(seconds, 3)}
