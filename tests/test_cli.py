@@ -62,6 +62,8 @@ def test_extract_writes_the_mesh_and_prints_only_paths(tmp_path):
     ("empty", ["extract", "{tmp}/empty.npz", "-o", "{tmp}/o.glb"], "empty.npz: no surface"),
     ("junk", ["info", "{tmp}/junk.npz"], "junk.npz: not a readable .npz"),
     ("junkmesh", ["info", "{tmp}/junk.glb"], "junk.glb: cannot read as a mesh"),
+    ("junk", ["extract", EXAMPLE, "-o", "{tmp}/junk.npz/o.glb"], "junk.npz: is a file, not a folder to write into"),
+    ("junk", ["extract", EXAMPLE, "-o", "{tmp}/junk.npz/deeper/o.glb"], "junk.npz: is a file, not a folder to write into"),
 ])
 def test_bad_input_gives_one_line_and_no_output(tmp_path, make, args, words):
     if make == "junk":
@@ -71,7 +73,7 @@ def test_bad_input_gives_one_line_and_no_output(tmp_path, make, args, words):
     elif make == "empty":
         save_gim(grid_gim(1, 1), tmp_path / "empty.npz")
     before = set(tmp_path.iterdir())
-    out = run(*[a.format(tmp=tmp_path) for a in args])
+    out = run(*[str(a).format(tmp=tmp_path) for a in args])
     assert out.returncode == 1
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("gimdiff: error: ") and words in lines[0], out.stderr

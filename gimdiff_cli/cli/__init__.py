@@ -59,14 +59,25 @@ class LazyGroup(click.Group):
         except InputError as e:
             _fail(str(e), EXIT_INPUT)
         except OSError as e:  # disk full, permission denied, ...: name the file, no traceback
-            where = f"{e.filename}: " if e.filename else ""
-            _fail(f"{where}{e.strerror or e}", EXIT_INPUT)
+            _fail(_os_error_line(e), EXIT_INPUT)
         except KeyboardInterrupt:
             _fail("interrupted", 130)
         except Exception as e:
             if os.environ.get("GIMDIFF_DEBUG"):
                 raise
             _fail(f"internal error: {type(e).__name__}: {e} (set GIMDIFF_DEBUG=1 for the traceback)", EXIT_INTERNAL)
+
+
+def _os_error_line(e: OSError) -> str:
+    if isinstance(e, (FileExistsError, NotADirectoryError)) and e.filename:
+        # An output's folder where a file of that name is: "File exists" / "Not a directory" say too little.
+        from pathlib import Path
+
+        blocking = next((p for p in (Path(e.filename), *Path(e.filename).parents) if p.exists()), None)
+        if blocking is not None and blocking.is_file():
+            return f"{blocking}: is a file, not a folder to write into"
+    where = f"{e.filename}: " if e.filename else ""
+    return f"{where}{e.strerror or e}"
 
 
 def _raise_interrupt(signum, frame) -> None:
