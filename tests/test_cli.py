@@ -136,6 +136,12 @@ def test_convert_bad_input_and_usage(tmp_path):
     assert out.returncode == 2 and "want a file ending in .npz" in out.stderr
     out = run("convert", tmp_path, "-o", tmp_path / "out", "--shard", "3/2")
     assert out.returncode == 2 and "want 0 <= I < N" in out.stderr
+    (tmp_path / "zero.obj").write_bytes(b"")
+    out = run("convert", tmp_path / "zero.obj", "-o", tmp_path / "o.npz")
+    assert out.returncode == 1 and out.stderr.strip() == f"gimdiff: error: {tmp_path / 'zero.obj'}: is empty (0 bytes)"
+    (tmp_path / "none").mkdir()
+    out = run("convert", tmp_path / "none", "-o", tmp_path / "out")
+    assert out.returncode == 0 and f"warning: no mesh files (.glb, .gltf, .obj, .ply, .stl, .off) under {tmp_path / 'none'}" in out.stderr
 
 
 def test_smooth_and_jump_guard_options_reach_the_extractor(tmp_path, monkeypatch):

@@ -67,7 +67,7 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
 
 
 def _convert_folder(root, outdir, resolution, workers, shard, captions, report, min_manual_uv, gap, timeout) -> None:
-    from gimdiff_cli.convert.batch import MANIFEST, run_batch
+    from gimdiff_cli.convert.batch import MANIFEST, MESH_SUFFIXES, run_batch
 
     def progress(n: int, total: int, row: dict) -> None:
         reason = f": {row['reason']}" if row.get("reason") else ""
@@ -76,6 +76,8 @@ def _convert_folder(root, outdir, resolution, workers, shard, captions, report, 
     summary = run_batch(root, outdir, resolution=resolution, workers=workers, shard=shard,
                         captions=Path(captions) if captions else None, report=report,
                         min_manual_uv=min_manual_uv, progress=progress, gap=gap, timeout=timeout)
+    if not (summary.rows or summary.already_done):  # a mistyped folder, or an empty shard of a job array
+        message(f"warning: no mesh files ({', '.join(MESH_SUFFIXES)}) under {root}")
     message(f"{summary.ok} converted, {summary.skipped} skipped, {summary.errors} failed, "
             f"{summary.already_done} already done -> {outdir / MANIFEST}")
     written([row["output"] for row in summary.rows if row["status"] == "ok"] + [outdir / MANIFEST])

@@ -40,6 +40,8 @@ def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
+    if path.stat().st_size == 0:  # an interrupted download or copy: say so, not what each parser makes of it
+        raise InputError(f"{path}: is empty (0 bytes)")
     if path.suffix.lower() in (".glb", ".gltf"):
         from gimdiff_cli.convert.gltf import read_gltf
 
