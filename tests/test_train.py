@@ -104,11 +104,13 @@ def test_unknown_keys_and_bad_values_are_named_with_the_file(tmp_path):
         ("data: {path: d, albedo_background: grey}\nbase: {path: b}\nstages: [{kind: vae}]\n",
          "data: albedo_background: want one of black, bleed, got 'grey'"),
         ("data: {path: d}\nstages: [{kind: vae}]\n", "data.path and base.path are required"),
+        (good + "stages: [\n", "not valid YAML (expected the node content, but found '<stream end>' at line 4, column 1)"),
     ]:
         bad.write_text(text)
         with pytest.raises(InputError) as e:
             load_config(bad)
         assert str(e.value).startswith(f"{bad}: ") and words in str(e.value), str(e.value)
+        assert "\n" not in str(e.value), "one line"
 
 
 def test_config_differences_name_the_changed_keys():

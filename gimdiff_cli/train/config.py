@@ -263,6 +263,15 @@ def _plain(x: Any) -> Any:
 # -- reading ------------------------------------------------------------------------------------
 
 
+def _yaml_problem(e) -> str:
+    """A YAMLError on one line: what went wrong and where (PyYAML's own text spans several lines,
+    with the offending line quoted)."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}"
+
+
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
     """Read a YAML config and apply `key.sub=value` overrides; InputError names the file and key."""
     import yaml
@@ -273,7 +282,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror})") from None
     except yaml.YAMLError as e:
-        raise InputError(f"{path}: not valid YAML ({e})") from None
+        raise InputError(f"{path}: not valid YAML ({_yaml_problem(e)})") from None
     cfg = config_from_dict(raw if raw is not None else {}, str(path))
     for item in overrides:
         cfg = apply_override(cfg, item)
