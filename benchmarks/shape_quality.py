@@ -401,6 +401,11 @@ def main() -> None:
                          "model card names, if the model was trained on slot layouts)")
     ap.add_argument("--zero-condition", action="store_true",
                     help="a self-conditioned model sampled with zero conditions at every step (an ablation)")
+    ap.add_argument("--guide-model", type=Path, metavar="BUNDLE",
+                    help="autoguidance: a weaker version of --model (an earlier checkpoint's bundle) to guide away from")
+    ap.add_argument("--autoguidance", type=float, default=2.0, help="autoguidance scale (with --guide-model)")
+    ap.add_argument("--autoguide-streams", choices=("geometry", "both"), default="geometry",
+                    help="the streams autoguidance acts on (with --guide-model)")
     ap.add_argument("--extract", action="append", default=[], metavar="KEY=VALUE",
                     help="extract_mesh keyword (JSON value), repeatable; default " + json.dumps(DEFAULT_EXTRACT))
     args = ap.parse_args()
@@ -417,12 +422,23 @@ def main() -> None:
     settings = parse_extract(args.extract)
     gen = {"steps": args.steps, "guidance": args.guidance, "geometry_guidance": args.geometry_guidance,
            "guidance_interval": args.guidance_interval}
+    autoguidance = None if args.guide_model is None else {
+        "guide_model": str(args.guide_model), "scale": args.autoguidance, "streams": args.autoguide_streams}
     model = args.model or default_model("auto")
     backend = open_backend(model)
     if args.zero_condition:
         if not backend.self_conditioned:
             ap.error(f"--zero-condition: {model} is not self-conditioned")
         backend.self_conditioned = False  # generate then feeds the pair no previous prediction: zeros
+    if args.guide_model is not None:
+        from gimdiff_cli.sampling.guidance import autoguided
+
+        guide = open_backend(args.guide_model)
+        if backend.self_conditioned or guide.self_conditioned or \
+                (guide.albedo_channels, guide.geometry_channels) != (backend.albedo_channels, backend.geometry_channels):
+            ap.error(f"--guide-model {args.guide_model}: want a model of --model's streams, neither self-conditioned")
+        streams = slice(backend.albedo_channels, None) if args.autoguide_streams == "geometry" else slice(0, None)
+        backend.pair = autoguided(backend.pair, guide.pair, scale=args.autoguidance, channels=streams)
     defaults = backend.settings.get("defaults", {})
     resolution = int(defaults.get("resolution", 64))
     if args.slots is None:
@@ -491,6 +507,7 @@ def main() -> None:
     print(f"machine: {machine()}\nmodel: {model}; {n} samples and references a category, {args.points} points; "
           f"generation {json.dumps({k: v for k, v in gen.items() if v is not None} or 'bundle defaults')}; "
           f"extract_mesh {json.dumps(settings)}"
+          f"{f'; autoguidance {json.dumps(autoguidance)}' if autoguidance else ''}"
           f"{f'; slot layouts {args.slots}' if args.slots else ''}\n")
     for c in categories:
         print(f"### {c}\n\n{table(HEADER, rows_for(results[c]))}\n")
@@ -512,7 +529,7 @@ def main() -> None:
         per_object = {c: {"samples": samp[c]["stats"], "prompts": samp[c]["prompts"], "floor": flo[c]["stats"],
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
-               "per_category": n, "points": args.points, "generation": gen, "extract": settings,
+               "per_category": n, "points": args.points, "generation": gen, "autoguidance": autoguidance, "extract": settings,
                "chart_gap": args.chart_gap, "zero_condition": args.zero_condition, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
                "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
                "categories": results, "overall": overall, "components_within": within, "roundtrip": rt, "seconds": timing, "objects": per_object}

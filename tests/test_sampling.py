@@ -22,6 +22,7 @@ from gimdiff_cli.errors import InputError
 from gimdiff_cli.sampling import (
     SAMPLERS,
     Schedule,
+    autoguided,
     betas_for,
     gaussian_noise,
     guided,
@@ -380,6 +381,30 @@ def test_guidance_runs_one_doubled_batch_and_guides_each_stream():
     only = guided(recording_pair([]), uncond_cond=(uncond, cond), scale=5.0, geometry_scale=1.0,
                   split=4)(x, 500)
     np.testing.assert_array_equal(only[:, 4:], c[:, 4:])
+
+
+def test_autoguidance_extrapolates_from_the_bad_model_on_its_channels_only():
+    x, _, cond = pair_inputs()
+    good_calls, bad_calls = [], []
+    good, bad = recording_pair(good_calls), (lambda x, t, ctx: bad_calls.append(1) or 0.5 * x * ctx)
+    g, b = x * cond + 0.5, 0.5 * x * cond
+    out = autoguided(good, bad, scale=3.0, channels=slice(4, None))(x, 500, cond)
+    np.testing.assert_array_equal(out[:, :4], g[:, :4])  # the albedo channels: good's prediction
+    np.testing.assert_allclose(out[:, 4:], b[:, 4:] + 3.0 * (g[:, 4:] - b[:, 4:]), rtol=1e-6)
+    both = autoguided(good, bad, scale=3.0, channels=slice(0, None))(x, 500, cond)
+    np.testing.assert_allclose(both, b + 3.0 * (g - b), rtol=1e-6)
+    middle = autoguided(good, bad, scale=3.0, channels=slice(1, 3))(x, 500, cond)
+    np.testing.assert_array_equal(middle[:, [0, 3, 4, 5]], g[:, [0, 3, 4, 5]])
+    bad_calls.clear()
+    np.testing.assert_array_equal(autoguided(good, bad, scale=1.0, channels=slice(4, None))(x, 500, cond), g)
+    assert bad_calls == [], "scale 1 is good's prediction, without a call to the bad model"
+    # Classifier-free guidance composes on top: both halves of its doubled batch are autoguided.
+    uncond = cond[::-1].copy()
+    cfg = guided(autoguided(good, bad, scale=3.0, channels=slice(4, None)), uncond_cond=(uncond, cond), scale=2.0,
+                 rescale=0.0, split=4)(x, 500)
+    u_ag = autoguided(good, bad, scale=3.0, channels=slice(4, None))(x, 500, uncond)
+    c_ag = autoguided(good, bad, scale=3.0, channels=slice(4, None))(x, 500, cond)
+    np.testing.assert_allclose(cfg, u_ag + 2.0 * (c_ag - u_ag), rtol=1e-5, atol=1e-5)
 
 
 def test_guidance_interval_guides_inside_it_and_runs_the_cond_half_alone_outside():

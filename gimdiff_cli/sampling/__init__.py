@@ -8,7 +8,7 @@ A sampler runs a model `model(x, t) -> prediction` from noise to a clean state:
     x = SAMPLERS["dpmpp_2m"](model, noise, schedule, schedule.sampling_timesteps(25))
 """
 
-from gimdiff_cli.sampling.guidance import guided, rescale_guidance, sigma_interval
+from gimdiff_cli.sampling.guidance import autoguided, guided, rescale_guidance, sigma_interval
 from gimdiff_cli.sampling.samplers import SAMPLERS, denoise, gaussian_noise, sample_ddim, sample_dpmpp_2m
 from gimdiff_cli.sampling.streams import with_geometry_prediction, with_self_condition
 from gimdiff_cli.sampling.schedule import (
@@ -25,6 +25,7 @@ from gimdiff_cli.sampling.schedule import (
 __all__ = [
     "SAMPLERS",
     "Schedule",
+    "autoguided",
     "betas_for",
     "denoise",
     "gaussian_noise",

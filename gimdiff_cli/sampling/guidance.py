@@ -122,6 +122,29 @@ def guided(model: ConditionedModel, *, uncond_cond: tuple[Any, Any], scale: floa
     return guided_model
 
 
+def autoguided(good: ConditionedModel, bad: ConditionedModel, *, scale: float, channels: slice) -> ConditionedModel:
+    """Autoguidance (Karras et al. 2024, "Guiding a diffusion model with a bad version of itself"):
+    pred = bad + scale (good - bad) on `channels` of the prediction, good's prediction elsewhere.
+
+    good, bad: `model(x, t, context) -> pred` of one parameterisation, in x's shape (B, C, h, w);
+    bad is a weaker version of good (less trained, or smaller) that makes the same kind of errors
+    more strongly, so extrapolating away from it removes them without the loss of variety that
+    guiding away from the unconditional model costs. Both see the same conditioning. scale 1
+    returns good's prediction. The result takes classifier-free guidance (`guided`) on top.
+    """
+
+    def model(x: Array, t: int, context: Any) -> Array:
+        g = good(x, t, context)
+        if scale == 1:
+            return g
+        b = bad(x, t, context)
+        mixed = b[:, channels] + scale * (g[:, channels] - b[:, channels])
+        before, after = g[:, : channels.start or 0], g[:, channels.stop:] if channels.stop is not None else g[:, :0]
+        return _cat([before, mixed, after], axis=1)
+
+    return model
+
+
 def sigma_interval(alpha_sigma: Callable[[int], tuple[float, float]], low: float, high: float) -> Callable[[int], bool]:
     """The `guide_at` of guidance limited to noise levels sigma/alpha in (low, high] (Kynkaanniemi
     et al. 2024, "Applying guidance in a limited interval": guidance at high noise costs diversity,
