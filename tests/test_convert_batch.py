@@ -151,6 +151,7 @@ def test_a_hung_or_killed_input_is_recorded_and_the_batch_goes_on(tmp_path, monk
         return real(path, **kw)
 
     monkeypatch.setattr(pipeline, "convert_mesh", misbehaving)  # forked workers inherit it
+    others = set(multiprocessing.active_children())
     src = tmp_path / "in"
     for name in ("a", "hang", "killed", "z"):
         save(quad(), src / f"{name}.glb")
@@ -163,7 +164,7 @@ def test_a_hung_or_killed_input_is_recorded_and_the_batch_goes_on(tmp_path, monk
     assert rows["hang.glb"]["reason"] == f"{src / 'hang.glb'}: timed out after 3 s (stopped)"
     assert rows["killed.glb"]["reason"] == f"{src / 'killed.glb'}: the converting process died (signal SIGKILL)"
     assert (summary.ok, summary.errors, summary.exit_code) == (2, 2, 1)
-    assert not multiprocessing.active_children(), "no worker outlives the batch"
+    assert set(multiprocessing.active_children()) <= others, "no worker outlives the batch"
     assert read_manifest(tmp_path / "out")["hang.glb"]["status"] == "error"
 
 
