@@ -202,6 +202,8 @@ def test_the_command_default_time_limit_is_the_batch_default():
     from gimdiff_cli.convert.batch import DEFAULT_TIMEOUT
 
     assert next(p.default for p in convert.params if p.name == "timeout") == DEFAULT_TIMEOUT
+    out = cli("convert", REPO, "-o", REPO / "never-written", "--timeout", "-1")
+    assert out.returncode == 2 and "'--timeout': -1.0 is not in the range x>=0" in out.stderr
 
 
 def _running(pid: int) -> bool:

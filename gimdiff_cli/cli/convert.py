@@ -26,7 +26,7 @@ from gimdiff_cli.cli._output import message, output_suffix, parse_shard, written
 @click.option("--shard", default=None, callback=parse_shard, metavar="I/N", help="Convert only shard I of N of a folder.")
 @click.option("--captions", type=click.Path(exists=True, dir_okay=False),
               help="CSV (id,caption) or JSONL captions to join into the manifest (folders).")
-@click.option("--timeout", default=600.0,  # convert.batch.DEFAULT_TIMEOUT (a test keeps them equal) show_default=True, type=click.FloatRange(0),
+@click.option("--timeout", default=600.0, show_default=True, type=click.FloatRange(0),  # = batch.DEFAULT_TIMEOUT (tested)
               help="Seconds an input of a folder may take before it is stopped and recorded as failed (0: no limit).")
 @click.option("--chart-gap", default=2, show_default=True, type=click.IntRange(1, 64),
               help="Empty pixels between charts (training data for a model of latent factor f: f).")
