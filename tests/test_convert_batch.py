@@ -213,3 +213,31 @@ def _running(pid: int) -> bool:
     except (FileNotFoundError, ProcessLookupError):
         return False
     return state != "Z"
+
+
+@linux_only
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_kill_stops_the_batch_and_its_workers(tmp_path, sig):
+    """Ctrl-C (SIGINT to the whole process group) or `kill` (SIGTERM to the command): exit 130,
+    one line, whole manifest rows, and no worker left running."""
+    src = tmp_path / "in"
+    for k in range(60):  # far more than convert before the signal, on any machine
+        save(quad(offset=(k, 0, 0)), src / f"q{k:02d}.glb")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "gimdiff_cli", "convert", str(src), "-o", str(out), "--resolution", "512",
+                             "--workers", "2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(read_manifest(out)) < 2:
+        time.sleep(0.05)
+    workers = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+    assert len(workers) == 2
+    os.killpg(proc.pid, sig) if sig == signal.SIGINT else proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.decode().strip().splitlines()[-1] == "gimdiff: error: interrupted"
+    deadline = time.time() + 10
+    while any(_running(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(_running(w) for w in workers), "the workers stopped with the batch"
+    for line in (out / "manifest.jsonl").read_text().splitlines():
+        json.loads(line)
