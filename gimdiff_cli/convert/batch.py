@@ -11,9 +11,10 @@ input tree (`a/chair.glb` -> `OUTDIR/a/chair.npz`) so that equal names in differ
 never collide.
 
 Every input is converted in a child process (`--workers` of them, each reused for input after
-input): an input that runs past `--timeout` seconds (xatlas has been seen to hang on real meshes)
-or takes its process down (a crash in a C library, the kernel's out-of-memory killer) becomes an
-error row naming the file and why, and the batch goes on in a fresh process.
+input): an input that runs past `--timeout` seconds (xatlas-python has an open report of
+parametrize never returning on a scanned mesh) or takes its process down (a crash in a C library,
+the kernel's out-of-memory killer) becomes an error row naming the file and why, and the batch
+goes on in a fresh process.
 
 Sharding: `--shard I/N` keeps the inputs whose relative path hashes (SHA-1) to I modulo N, so
 the N jobs of a cluster array split any folder without coordination, and adding files to the
