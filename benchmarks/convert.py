@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -22,6 +21,7 @@ from _common import machine, table  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gimdiff_cli.convert.batch import find_meshes  # noqa: E402
+from gimdiff_cli.convert.isolate import cpu_seconds  # noqa: E402
 from gimdiff_cli.convert.pipeline import convert_mesh  # noqa: E402
 from gimdiff_cli.convert.quality import conversion_quality  # noqa: E402
 
@@ -40,9 +40,9 @@ def main() -> None:
     for path in find_meshes(args.meshes):
         name = path.relative_to(args.meshes).as_posix()
         try:
-            t = time.process_time()
+            t = cpu_seconds()
             convert_mesh(path, resolution=args.speed_res)
-            cpu = time.process_time() - t
+            cpu = cpu_seconds() - t
             res = convert_mesh(path, resolution=args.quality_res)
             q = conversion_quality(path, res.gim, samples=args.samples)
         except Exception as e:  # report and go on: a benchmark row per mesh

@@ -37,6 +37,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Callable
 
+from gimdiff_cli.convert.isolate import die_with_parent, signal_text
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.jsonfile import last_rows
 
@@ -261,35 +262,20 @@ class _Worker:
         self.conn.close()
         code = self.process.exitcode
         if code is not None and code < 0:
-            try:
-                return f"signal {signal.Signals(-code).name}"
-            except ValueError:  # a real-time signal has no name
-                return f"signal {-code}"
+            return signal_text(-code)
         return f"exit code {code}"
 
 
 def _serve(conn) -> None:
     """A worker's loop: convert_one for every task received, until the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops the batch
-    _die_with_parent()
+    die_with_parent()
     while True:
         try:
             task = conn.recv()
         except (EOFError, OSError):
             return
         conn.send(convert_one(task))
-
-
-def _die_with_parent() -> None:
-    """On Linux, have the kernel kill this process when its parent dies (a hung conversion must
-    not outlive a killed batch)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
 
 
 def _error_row(task: tuple, why: str, seconds: float) -> dict:

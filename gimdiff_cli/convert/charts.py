@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gimdiff_cli.convert.source import MIN_FACE_AREA, SourceMesh, triangle_areas_3d
+from gimdiff_cli.convert.unwrap import face_uvs
 
 # Unit-box positions are welded on a 2^-20 grid (~1e-6): exact duplicates always agree, and a
 # seam's two sides are never closer than this in any real mesh.
@@ -308,12 +309,9 @@ def _sliver_faces(corners: np.ndarray, area3: np.ndarray) -> np.ndarray:
 
 
 def _xatlas_uvs(corners: np.ndarray, pos_id: np.ndarray) -> np.ndarray:
-    """Unwrap faces (F, 3, 3) with xatlas over their welded connectivity -> (F, 3, 2) UVs."""
-    import xatlas
-
+    """Unwrap faces (F, 3, 3) with xatlas over their welded connectivity -> (F, 3, 2) UVs
+    (unwrap.py: in a child process, cut into pieces should xatlas crash)."""
     ids, inverse = np.unique(pos_id.ravel(), return_inverse=True)
     vertices = np.zeros((len(ids), 3), np.float32)
     vertices[inverse] = corners.reshape(-1, 3)
-    faces = inverse.reshape(-1, 3).astype(np.uint32)
-    _, indices, uvs = xatlas.parametrize(vertices, faces)
-    return uvs.astype(np.float64)[indices]
+    return face_uvs(vertices, inverse.reshape(-1, 3).astype(np.uint32))

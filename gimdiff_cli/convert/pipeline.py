@@ -25,7 +25,6 @@ the surface that the GIM holds.
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,11 +32,13 @@ import numpy as np
 
 from gimdiff_cli.convert.albedo import sample_albedo
 from gimdiff_cli.convert.charts import Charts, build_charts, island_clusters
+from gimdiff_cli.convert.isolate import cpu_seconds
 from gimdiff_cli.convert.load import load_mesh
 from gimdiff_cli.convert.source import SourceMesh, triangle_areas_3d
 from gimdiff_cli.convert.pack import (PACKING_EFFICIENCY, Packing, PackingError, affordable_scale,
                                       min_area_rotation, pack_charts, rotate)
 from gimdiff_cli.convert.raster import Raster, extend_boundary, rasterize_triangles
+from gimdiff_cli.convert.unwrap import UnwrapFailed
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim import GeometryImage
 
@@ -78,7 +79,14 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
     Raises InputError for a file that cannot be converted and Rejected when the hand-unwrapped
     area fraction is below `min_manual_uv`.
     """
-    start = time.process_time()
+    try:
+        return _convert(path, resolution, min_manual_uv, gap)
+    except UnwrapFailed as e:
+        raise InputError(f"{path}: {e}") from None
+
+
+def _convert(path: str | os.PathLike, resolution: int, min_manual_uv: float, gap: int) -> ConvertResult:
+    start = cpu_seconds()
     if resolution < 8:
         raise InputError(f"resolution {resolution} is too small (want at least 8)")
     if gap < 1:
@@ -133,7 +141,7 @@ def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: 
         "pixels_per_unit": round(float(packing.scale), 3),
         "coverage": round(gim.valid_pixels / resolution**2, 4),
         "warnings": list(mesh.warnings),
-        "cpu_seconds": round(time.process_time() - start, 3),
+        "cpu_seconds": round(cpu_seconds() - start, 3),
     }
     if fit.charts_dropped:
         report["warnings"].append(
