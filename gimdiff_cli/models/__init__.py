@@ -4,7 +4,7 @@ Names are imported from their submodules on first use (PEP 562), so importing on
 this package (a bundle reader, say) does not pull in diffusers.
 """
 
-from importlib import import_module
+from gimdiff_cli.lazy import lazy_exports
 
 _EXPORTS = {
     "CollaborativeUNet": "gimdiff_cli.models.pair",
@@ -18,8 +18,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -12,7 +12,7 @@
 Names load on first use (PEP 562): `import gimdiff_cli.train.config` needs neither torch nor diffusers.
 """
 
-from importlib import import_module
+from gimdiff_cli.lazy import lazy_exports
 
 _EXPORTS = {
     "TrainConfig": "gimdiff_cli.train.config",
@@ -26,8 +26,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _EXPORTS)
