@@ -121,3 +121,21 @@ def test_three_sheets_on_one_seam_leave_no_non_manifold_edge():
 def test_commands_stitch_by_default():
     mesh = extract_mesh(two_chart_plane(), stitch=True)
     assert merged_length(mesh) < merged_length(extract_mesh(two_chart_plane())) - 1.5
+
+
+def test_a_part_the_zipper_empties_is_dropped():
+    """A generated GIM (the default model, an empty prompt, 2 steps) with a one-face chart whose
+    three vertices all lie within half a spacing of other charts' borders: the zipper takes its
+    face, and the part must go with it (a GLB accessor needs a vertex)."""
+    from pathlib import Path
+
+    from exporters.glb import glb_bytes
+    from gimdiff_cli.gim import load_gim
+
+    gim = load_gim(Path(__file__).parent / "data" / "zipper_empties_a_part.npz")
+    loose = extract_mesh(gim, smooth=2, smooth_radius=4)
+    zipped = extract_mesh(gim, smooth=2, smooth_radius=4, stitch=True)
+    assert min(len(p.faces) for p in loose.parts) >= 1
+    assert len(zipped.parts) == len(loose.parts) - 1, "one part is zipped away"
+    assert all(len(p.faces) and len(p.vertices) for p in zipped.parts)
+    assert glb_bytes(zipped)[:4] == b"glTF"

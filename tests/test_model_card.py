@@ -257,7 +257,11 @@ def test_generate_warns_in_one_line_for_a_prompt_it_does_not_know(tmp_path):
     assert len(lines) == 1 and lines[0].startswith('gimdiff: warning: "a fire-breathing dragon"') and "chairs" in lines[0]
     assert (tmp_path / "d.glb").is_file()
     known = CliRunner().invoke(main, ["generate", "a red wooden chair", "-o", str(tmp_path / "c.glb"), "--steps", "2"])
-    assert known.exit_code == 0 and "unlike anything" not in known.stderr
+    assert known.exit_code == 0 and "unlike anything" not in known.stderr and "warning" not in known.stderr
+    empty = CliRunner().invoke(main, ["generate", " ", "-o", str(tmp_path / "e.glb"), "--steps", "2"])
+    assert empty.exit_code == 0 and (tmp_path / "e.glb").is_file()
+    assert [line for line in empty.stderr.splitlines() if "warning" in line] == [
+        "gimdiff: warning: the prompt is empty: an unconditional sample, of any category the model knows"]
 
 
 def test_card_lines_count_the_stages_of_every_run_a_fine_tune_came_from():

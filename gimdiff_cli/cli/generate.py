@@ -131,8 +131,12 @@ def _open(model, backend, device, dtype, ip_adapter, style_image, ip_scale):
 
 
 def _warn_unfamiliar(engine, prompts: list[str]) -> None:
-    """One line for each distinct prompt the model's card says it does not know (it still runs)."""
+    """One line for each distinct prompt the model's card says it does not know, and for an empty
+    one (an unset shell variable, most likely); both still run."""
     for text in dict.fromkeys(prompts):
+        if not text.strip():
+            message("warning: the prompt is empty: an unconditional sample, of any category the model knows")
+            continue
         line = engine.check_prompt(text)
         if line is not None:
             message(line)
