@@ -134,3 +134,24 @@ def test_a_sphere_that_crashes_xatlas_converts(tmp_path):
     result = convert_mesh(path, resolution=128)
     assert result.report["area_covered"] > 0.99
     assert result.report["charts_xatlas"] >= 2
+
+
+@needs_fork
+def test_a_batch_worker_survives_xatlas_crashing_too(monkeypatch, tmp_path):
+    """Batch workers are forked processes themselves: their xatlas calls run in children of
+    theirs, and a crash there is cut into pieces as in one-mesh runs."""
+    from gimdiff_cli.convert.batch import run_batch
+
+    parametrize = unwrap._parametrize
+
+    def crashes_on_closed_surfaces(vertices, faces):
+        if len(faces) > 700:
+            _crash()
+        return parametrize(vertices, faces)
+
+    monkeypatch.setattr(unwrap, "_parametrize", crashes_on_closed_surfaces)  # forked workers inherit it
+    (tmp_path / "in").mkdir()
+    trimesh.creation.icosphere(subdivisions=3).export(tmp_path / "in" / "ball.ply")
+    summary = run_batch(tmp_path / "in", tmp_path / "out", resolution=64, workers=1)
+    assert summary.ok == 1 and summary.errors == 0, summary.rows
+    assert summary.rows[0]["charts"] >= 2 and summary.rows[0]["area_covered"] > 0.99
