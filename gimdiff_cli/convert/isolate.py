@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import time
+import warnings
 from typing import Callable
 
 import numpy as np
@@ -51,10 +52,21 @@ def call_in_child(fn: Callable[..., tuple[np.ndarray, ...]], *args) -> tuple[np.
     if not isolation_available():
         return fn(*args)
     read_fd, write_fd = os.pipe()
-    # Ctrl-C is held back until the parent is inside the try below, so that no interrupt can
-    # land between the fork and the cleanup that kills the child.
+    # Ctrl-C is held back until the parent is inside the try that reads the answer, so that no
+    # interrupt can land between the fork and the cleanup that kills the child.
     held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    pid = os.fork()
+    try:
+        with warnings.catch_warnings():
+            # Python 3.12+ warns about forking a process with threads (numpy's BLAS pool has
+            # some): the child only runs the native call and writes to a pipe, taking no lock
+            # they may hold.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            pid = os.fork()
+    except BaseException:  # no child (out of processes or memory): undo, and say so
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
+        os.close(read_fd)
+        os.close(write_fd)
+        raise
     if pid == 0:  # the child: never return into the parent's stack, never run its atexit hooks
         os.close(read_fd)
         _child(fn, args, write_fd, held)
