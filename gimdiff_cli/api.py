@@ -127,17 +127,20 @@ def save_preview(gim: GeometryImage, path: str | os.PathLike, mesh: MeshParts | 
 
 
 def convert_mesh(path: str | os.PathLike, resolution: int = 768, *, min_manual_uv: float = 0.0,
-                 chart_gap: int | None = None, measure: bool = False) -> ConvertResult:
+                 chart_gap: int | None = None, measure: bool = False,
+                 notify: Callable[[str], None] | None = None) -> ConvertResult:
     """A mesh file (GLB, glTF, OBJ, PLY, ...) -> `ConvertResult`: `.gim`, a resolution x
     resolution GeometryImage whose charts are the mesh's UV islands, and `.report` (charts,
     hand-UV fraction, coverage, warnings, ...; docs/convert.md). chart_gap: empty pixels between
     charts (None: 2). measure: add the conversion quality to the report (chamfer_pct, area_ratio,
     p99_pct: point-to-surface distances against the source, in % of its bounding-box diagonal).
-    Raises InputError for a file that cannot be converted (Rejected below `min_manual_uv`)."""
+    notify: called with one line before a step that may take minutes (xatlas on a large mesh
+    without UVs). Raises InputError for a file that cannot be converted (Rejected below
+    `min_manual_uv`)."""
     from gimdiff_cli.convert.pipeline import GAP_PIXELS, convert_mesh as convert
 
     result = convert(path, resolution=resolution, min_manual_uv=min_manual_uv,
-                     gap=GAP_PIXELS if chart_gap is None else chart_gap)
+                     gap=GAP_PIXELS if chart_gap is None else chart_gap, notify=notify)
     if measure:
         from gimdiff_cli.convert.quality import conversion_quality
 

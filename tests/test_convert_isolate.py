@@ -155,3 +155,20 @@ def test_a_batch_worker_survives_xatlas_crashing_too(monkeypatch, tmp_path):
     summary = run_batch(tmp_path / "in", tmp_path / "out", resolution=64, workers=1)
     assert summary.ok == 1 and summary.errors == 0, summary.rows
     assert summary.rows[0]["charts"] >= 2 and summary.rows[0]["area_covered"] > 0.99
+
+
+def test_a_long_unwrap_is_announced_in_one_line(monkeypatch, tmp_path):
+    from click.testing import CliRunner
+
+    from gimdiff_cli.cli import main
+    from gimdiff_cli.convert import pipeline
+
+    path = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=2).export(path)  # 320 faces, none with UVs
+    monkeypatch.setattr(pipeline, "SLOW_UNWRAP_FACES", 319)
+    said = CliRunner().invoke(main, ["convert", str(path), "-o", str(tmp_path / "a.npz"), "--resolution", "64"])
+    assert said.exit_code == 0, said.output
+    assert f"gimdiff: {path}: unwrapping 320 faces without UVs with xatlas (this can take minutes)" in said.stderr
+    monkeypatch.setattr(pipeline, "SLOW_UNWRAP_FACES", 320)
+    quiet = CliRunner().invoke(main, ["convert", str(path), "-o", str(tmp_path / "b.npz"), "--resolution", "64"])
+    assert quiet.exit_code == 0 and "unwrapping" not in quiet.stderr

@@ -49,7 +49,8 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
     from gimdiff_cli.api import convert_mesh, save_gim, save_preview
 
     start = time.perf_counter()
-    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv, chart_gap=gap, measure=report)
+    result = convert_mesh(mesh, resolution=resolution, min_manual_uv=min_manual_uv, chart_gap=gap, measure=report,
+                          notify=message)
     r = result.report
     for w in r["warnings"]:
         message(f"warning: {w}")

@@ -97,7 +97,7 @@ def build_charts(mesh: SourceMesh, unwrap: np.ndarray | None = None) -> Charts:
     area3 = triangle_areas_3d(mesh.corners)
     keep = area3 > MIN_FACE_AREA
     uv_area = signed_uv_areas(mesh.uv)
-    has_uv = keep & np.isfinite(uv_area) & (np.abs(uv_area) > MIN_UV_AREA)
+    has_uv = keep & usable_uvs(uv_area)
     if unwrap is not None:
         has_uv &= ~unwrap
     pos_id = welded_corners(mesh.corners)
@@ -189,6 +189,12 @@ def island_clusters(mesh: SourceMesh, charts: Charts, small: np.ndarray) -> tupl
 def welded_corners(corners: np.ndarray) -> np.ndarray:
     """(F, 3, 3) unit-box corner positions -> (F, 3) int64 ids, equal for corners at one place."""
     return _weld(corners.reshape(-1, 3), _WELD).reshape(-1, 3)
+
+
+def usable_uvs(uv_area: np.ndarray) -> np.ndarray:
+    """(F,) signed UV areas -> (F,) bool: the faces whose UVs can place them (finite, not of zero
+    area); the others are unwrapped with xatlas."""
+    return np.isfinite(uv_area) & (np.abs(uv_area) > MIN_UV_AREA)
 
 
 def signed_uv_areas(uv: np.ndarray) -> np.ndarray:

@@ -27,11 +27,12 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from gimdiff_cli.convert.albedo import sample_albedo
-from gimdiff_cli.convert.charts import Charts, build_charts, island_clusters
+from gimdiff_cli.convert.charts import Charts, build_charts, island_clusters, signed_uv_areas, usable_uvs
 from gimdiff_cli.convert.isolate import cpu_seconds
 from gimdiff_cli.convert.load import load_mesh
 from gimdiff_cli.convert.source import SourceMesh, triangle_areas_3d
@@ -59,6 +60,11 @@ MERGE_ROUNDS = 4
 _DROP_BACKOFF = 0.8
 
 
+# Faces without UVs beyond which xatlas takes long enough to announce: 30 s for a noisy sphere
+# of 81,920 faces here, 114 s for one of 327,680.
+SLOW_UNWRAP_FACES = 50_000
+
+
 class Rejected(InputError):
     """The mesh converts, but fails a requested filter (e.g. --min-manual-uv): skipped, not an error."""
 
@@ -70,28 +76,34 @@ class ConvertResult:
 
 
 def convert_mesh(path: str | os.PathLike, resolution: int = 768, min_manual_uv: float = 0.0,
-                 gap: int = GAP_PIXELS) -> ConvertResult:
+                 gap: int = GAP_PIXELS, notify: Callable[[str], None] | None = None) -> ConvertResult:
     """Convert the mesh at `path` into a resolution x resolution GIM (module docstring).
 
     gap: empty pixels kept between charts (>= 1; 2 by default). A diffusion model over latents of
     factor f separates charts more easily when they are at least f apart (the default model's data).
+    notify: called with one line before a step that may take long (xatlas on more than
+    SLOW_UNWRAP_FACES faces without UVs), so that a command can say what it is doing.
 
     Raises InputError for a file that cannot be converted and Rejected when the hand-unwrapped
     area fraction is below `min_manual_uv`.
     """
     try:
-        return _convert(path, resolution, min_manual_uv, gap)
+        return _convert(path, resolution, min_manual_uv, gap, notify)
     except UnwrapFailed as e:
         raise InputError(f"{path}: {e}") from None
 
 
-def _convert(path: str | os.PathLike, resolution: int, min_manual_uv: float, gap: int) -> ConvertResult:
+def _convert(path: str | os.PathLike, resolution: int, min_manual_uv: float, gap: int,
+             notify: Callable[[str], None] | None) -> ConvertResult:
     start = cpu_seconds()
     if resolution < 8:
         raise InputError(f"resolution {resolution} is too small (want at least 8)")
     if gap < 1:
         raise InputError(f"chart gap {gap} is too small (want at least 1, so that no 2x2 block touches two charts)")
     mesh = load_mesh(path)
+    without_uvs = int((~usable_uvs(signed_uv_areas(mesh.uv))).sum())
+    if notify is not None and without_uvs > SLOW_UNWRAP_FACES:
+        notify(f"{path}: unwrapping {without_uvs:,} faces without UVs with xatlas (this can take minutes)")
     charts = build_charts(mesh)
     if not charts.num_charts:
         raise InputError(f"{path}: no face has a non-zero area")
