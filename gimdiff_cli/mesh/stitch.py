@@ -79,7 +79,8 @@ def spacing(mesh: MeshParts) -> float:
 def stitch(mesh: MeshParts, tolerance: float | None = None) -> MeshParts:
     """Zipper the seams between parts (module docstring). tolerance: 3D distance; default
     adaptive (module docstring). Returns a new MeshParts with normals cleared (recompute them);
-    parts keep their names, order and chart ids."""
+    parts keep their names, order and chart ids (a part whose every face the zipper took is
+    dropped)."""
     if not mesh.parts or (len(mesh.parts) < 2 and mesh.texture is None):
         return mesh  # one part and no image coordinates: no seam can be told from a border
     step = spacing(mesh)
@@ -429,8 +430,8 @@ def _crowding_faces(points: np.ndarray, faces: np.ndarray, changed: np.ndarray, 
 
 
 def _assemble(mesh: MeshParts, seams: _Seams, zipped: _Zipped) -> list[MeshPart]:
-    """The zipper's result as the mesh's parts again, without degenerate faces and without
-    vertices that no face uses; a new vertex is of its edge's part, with the UV interpolated
+    """The zipper's result as the mesh's parts again, without degenerate faces, without
+    vertices that no face uses and without parts left with no face; a new vertex is of its edge's part, with the UV interpolated
     along the edge."""
     points, faces = zipped.points, zipped.faces
     faces = faces[np.linalg.norm(face_normals(points, faces).astype(np.float64), axis=1) > seams.tiny]
@@ -451,9 +452,11 @@ def _assemble(mesh: MeshParts, seams: _Seams, zipped: _Zipped) -> list[MeshPart]
     fcount = np.bincount(owner, minlength=len(mesh.parts))
     vertex_ids = np.split(ids, np.cumsum(count)[:-1])
     face_ids = np.split(local[faces[np.argsort(owner, kind="stable")]], np.cumsum(fcount)[:-1])
+    # A chart of a face or two can lose them all (its vertices merged onto a neighbour's border):
+    # an empty part is no part (a GLB accessor needs a vertex).
     return [replace(part, vertices=points[vs].astype(part.vertices.dtype), faces=fs.astype(part.faces.dtype),
                     uv=None if uv is None else uv[vs].astype(part.uv.dtype), normals=None)
-            for part, vs, fs in zip(mesh.parts, vertex_ids, face_ids)]
+            for part, vs, fs in zip(mesh.parts, vertex_ids, face_ids) if len(fs)]
 
 
 def _weld(points: np.ndarray) -> np.ndarray:

@@ -362,9 +362,6 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
         from gimdiff_cli.mesh.stitch import stitch as zipper
 
         mesh = zipper(mesh)
-        # A chart of a face or two can lose them all to the zipper (its vertices snapped onto a
-        # neighbour's border): an empty part is no part (a GLB accessor needs a vertex).
-        mesh = replace(mesh, parts=[part for part in mesh.parts if len(part.faces)])
         if max_faces is not None and mesh.num_faces > max_faces:  # the zipper's fans
             from gimdiff_cli.mesh.decimate import decimate
 
