@@ -139,6 +139,12 @@ def test_convert_bad_input_and_usage(tmp_path):
     (tmp_path / "zero.obj").write_bytes(b"")
     out = run("convert", tmp_path / "zero.obj", "-o", tmp_path / "o.npz")
     assert out.returncode == 1 and out.stderr.strip() == f"gimdiff: error: {tmp_path / 'zero.obj'}: is empty (0 bytes)"
+    (tmp_path / "chair.fbx").write_bytes(b"Kaydara FBX Binary  \x00")  # a format neither reader takes
+    out = run("convert", tmp_path / "chair.fbx", "-o", tmp_path / "o.npz")
+    assert out.returncode == 1 and out.stderr.strip() == (
+        f"gimdiff: error: {tmp_path / 'chair.fbx'}: .fbx is not a mesh format gimdiff reads "
+        "(it reads .glb, .gltf, .obj, .ply, .stl, .off; export it as glTF first)")
+    assert not (tmp_path / "o.npz").exists()
     (tmp_path / "none").mkdir()
     out = run("convert", tmp_path / "none", "-o", tmp_path / "out")
     assert out.returncode == 0 and f"warning: no mesh files (.glb, .gltf, .obj, .ply, .stl, .off) under {tmp_path / 'none'}" in out.stderr

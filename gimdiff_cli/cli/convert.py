@@ -57,7 +57,8 @@ def _convert_file(mesh, output, resolution, preview, explode, report, min_manual
     paths = [save_gim(result.gim, output)]
     if preview:
         paths.append(save_preview(result.gim, preview, explode=explode))
-    message(f"{mesh}: {r['charts']} charts ({r['charts_mirrored']} mirrored, {r['charts_xatlas']} from xatlas), "
+    charts = "1 chart" if r["charts"] == 1 else f"{r['charts']} charts"
+    message(f"{mesh}: {charts} ({r['charts_mirrored']} mirrored, {r['charts_xatlas']} from xatlas), "
             f"hand UVs {r['hand_uv_fraction']:.0%}, coverage {r['coverage']:.0%}, {time.perf_counter() - start:.2f} s")
     if report:
         message(f"{mesh}: {r['islands_merged']} small islands merged into {r['clusters']} charts, "

@@ -38,10 +38,10 @@ from pathlib import Path
 from typing import Callable
 
 from gimdiff_cli.convert.isolate import die_with_parent, signal_text
+from gimdiff_cli.convert.load import MESH_SUFFIXES
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.jsonfile import last_rows
 
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 MANIFEST = "manifest.jsonl"
 # Seconds an input may take before its process is stopped: the slowest shared mesh converts at
 # 768 px in a few seconds here, and a 2,000,000-face mesh in about a minute.

@@ -32,6 +32,11 @@ from gimdiff_cli.convert.source import (MAX_FACES, MIN_FACE_AREA, Material, Part
 from gimdiff_cli.errors import InputError
 from gimdiff_cli.gim.coords import normalize_to_unit_box
 
+# What `gimdiff convert` is documented to read, and what a folder batch picks up. trimesh reads a
+# few more (a standalone .drc, archives), which single files may still be.
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
+
+
 def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh:
     """Read `path` (GLB/glTF, OBJ + MTL, PLY, STL, OFF, ...); InputError names the file and the problem.
 
@@ -42,6 +47,7 @@ def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh
         raise InputError(f"{path}: no such file")
     if path.stat().st_size == 0:  # an interrupted download or copy: say so, not what each parser makes of it
         raise InputError(f"{path}: is empty (0 bytes)")
+    _check_format(path)
     if path.suffix.lower() in (".glb", ".gltf"):
         from gimdiff_cli.convert.gltf import read_gltf
 
@@ -81,6 +87,19 @@ def load_mesh(path: str | os.PathLike, max_faces: int = MAX_FACES) -> SourceMesh
         scale=scale,
         warnings=notes,
     )
+
+
+def _check_format(path: Path) -> None:
+    """InputError for a file type neither reader takes (FBX, Blend, USD, 3DS, ...): one line saying
+    what is read, instead of trimesh's NotImplementedError."""
+    import trimesh
+
+    name = path.name.lower()
+    if any(name.endswith("." + kind) for kind in (*trimesh.available_formats(), "glb", "gltf")):
+        return
+    kind = path.suffix or "a file without an extension"
+    raise InputError(f"{path}: {kind} is not a mesh format gimdiff reads (it reads {', '.join(MESH_SUFFIXES)}; "
+                     f"export it as glTF first)")
 
 
 def _check_some_area(path: Path, corners: np.ndarray) -> None:
