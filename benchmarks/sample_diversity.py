@@ -3,7 +3,9 @@
     python benchmarks/sample_diversity.py [--model BUNDLE] [--data GIMS_DIR] [--seeds 3] [--validation]
 
 Per category: the reported prompts of eval_default.py (or its validation ones), `--seeds` seeds
-each, one sample a call, the bundle's sampling defaults; and as many of the training set's GIMs
+each (prompt i of the category takes seeds i * SEEDS ... i * SEEDS + SEEDS - 1: no two prompts share
+a starting noise, which made paraphrases near-copies and read as collapse, until session 19), one
+sample a call, the bundle's sampling defaults; and as many of the training set's GIMs
 (DATA/CATEGORY_NNNN.npz, the first ones). For each set, over all pairs: the mean absolute
 difference of positions (model units, zero outside the mask, over every pixel) and the mean mask
 IoU. A category whose samples differ far less than its training objects do has collapsed to a
@@ -54,8 +56,8 @@ def main() -> None:
     backend = open_backend(model)
     rows, ratios = [], []
     for c in CATEGORIES:
-        samples = [generate(backend, GenerateRequest(prompt=p, seed=s)).gims[0]
-                   for p in prompts_for(c, args.validation) for s in range(args.seeds)]
+        samples = [generate(backend, GenerateRequest(prompt=p, seed=i * args.seeds + s)).gims[0]
+                   for i, p in enumerate(prompts_for(c, args.validation)) for s in range(args.seeds)]
         files = sorted(args.data.glob(f"{c}_*.npz"))[: len(samples)]
         if len(files) < 2:
             raise SystemExit(f"{args.data}: fewer than 2 training GIMs of {c}")

@@ -17,7 +17,12 @@ Three sets of objects per category, n of each (--per-category):
   data would score at this resolution, scored against the references exactly as the samples are.
 - **samples**: the model's generations for prompts outside the training captions
   (benchmarks/eval_default.py's reported prompts, never its validation ones), n a category, sample
-  j from prompt j mod 4, seed SAMPLE_SEED, extracted with the same settings as the floor.
+  j from prompt j mod P (P prompts a category: 4 reported, 2 validation), prompt i's samples drawn
+  from seed SAMPLE_SEED + i, extracted with the same settings as the floor. A seed per prompt, so
+  that no two samples start from the same noise: the set metrics assume independent draws, and
+  two paraphrases sampled from one noise come out near-copies (session 19: same-noise pairs 1.3-45
+  times closer than other pairs in 9 of 12 categories), which a shared seed turned into P copies of
+  n / P shapes. `--shared-noise` gives the protocol of sessions 5-18 (every prompt at SAMPLE_SEED).
 
 Point clouds: `--points` area-uniform samples (seeded), bbox centre at 0, longest side 1; Chamfer
 with squared distances (PointFlow). 1-NNA (50 % ideal), COV (higher is better) and MMD (Chamfer x
@@ -70,7 +75,7 @@ from gimdiff_cli.api import MeshOptions, model_smoothing  # noqa: E402
 REF_SEED = 1      # synth seed of the references (training used seed 0 only)
 FLOOR_SEED = 2    # synth seed of the floor set: disjoint from both
 VALIDATION_SEEDS = (3, 4)  # --validation: references and floor of their own, so that settings chosen there never see the reported ones
-SAMPLE_SEED = 0   # generation seed (each prompt's batch)
+SAMPLE_SEED = 0   # generation seed: prompt i of a category draws its samples from SAMPLE_SEED + i
 # As `gimdiff generate` extracts by default (api.MeshOptions); smoothing comes from the model's defaults.
 DEFAULT_EXTRACT = {k: v for k, v in MeshOptions().extract_kwargs().items() if k not in ("smooth", "smooth_radius")}
 GRID_SAMPLES = 5
@@ -214,8 +219,13 @@ def prompts_for(category: str, validation: bool = False) -> list[str]:
     return [p for p, c, _ in (VALIDATION_PROMPTS if validation else PROMPTS) if c == category]
 
 
+def sample_seed(prompt_index: int, shared_noise: bool = False, base: int = SAMPLE_SEED) -> int:
+    """The seed of a category's prompt_index-th prompt's samples (module docstring)."""
+    return base if shared_noise else base + prompt_index
+
+
 def samples(backend, categories: list[str], n: int, gen: dict, settings: dict, points: int, timing: dict,
-            validation: bool = False) -> dict:
+            validation: bool = False, shared_noise: bool = False, seed: int = SAMPLE_SEED) -> dict:
     from gimdiff_cli.generate import GenerateRequest, generate
 
     out = {}
@@ -227,15 +237,16 @@ def samples(backend, categories: list[str], n: int, gen: dict, settings: dict, p
             slots = list(range(i, n, len(prompts)))
             if not slots:
                 continue
-            req = GenerateRequest(prompt=prompt, num_samples=len(slots), seed=SAMPLE_SEED, **gen)
+            prompt_seed = sample_seed(i, shared_noise, seed)
+            req = GenerateRequest(prompt=prompt, num_samples=len(slots), seed=prompt_seed, **gen)
             for j, gim in zip(slots, generate(backend, req).gims):
-                gims[j] = (prompt, gim)
+                gims[j] = (prompt, gim, prompt_seed)
         timing["generate"] += time.perf_counter() - t
         t = time.perf_counter()
-        res = [score_gim(gim, settings, points, j) for j, (_, gim) in enumerate(gims)]
+        res = [score_gim(gim, settings, points, j) for j, (_, gim, _) in enumerate(gims)]
         timing["extract and statistics"] += time.perf_counter() - t
         out[c] = {"clouds": [r[0] for r in res], "stats": [r[1] for r in res], "meshes": [r[2] for r in res],
-                  "prompts": [p for p, _ in gims]}
+                  "prompts": [p for p, _, _ in gims], "seeds": [s for _, _, s in gims]}
         log(f"samples: {c} done ({n})")
     return out
 
@@ -391,6 +402,12 @@ def main() -> None:
     ap.add_argument("--geometry-guidance", type=float)
     ap.add_argument("--guidance-interval", type=guidance_interval_arg, metavar="LOW,HIGH",
                     help="guide only at noise levels sigma/alpha in (LOW, HIGH]; HIGH inf for no bound")
+    ap.add_argument("--sample-seed", type=int, default=SAMPLE_SEED,
+                    help="the samples' base seed (prompt i draws from it + i); another value measures how much "
+                         "the numbers move with the noise alone")
+    ap.add_argument("--shared-noise", action="store_true",
+                    help="every prompt's samples from the one seed SAMPLE_SEED (sessions 5-18's protocol; "
+                         "paraphrases then share their starting noise)")
     ap.add_argument("--validation", action="store_true",
                     help="sample eval_default.py's validation prompts (for choosing settings; report the default set)")
     ap.add_argument("--chart-gap", type=int, default=2,
@@ -472,7 +489,8 @@ def main() -> None:
     flo = floor(objects(floor_seed), settings, args.points)
     timing["floor (synth, convert, extract)"] = time.perf_counter() - t
     log(f"floor ready ({timing['floor (synth, convert, extract)']:.1f} s)")
-    samp = samples(backend, categories, n, gen, settings, args.points, timing, args.validation)
+    samp = samples(backend, categories, n, gen, settings, args.points, timing, args.validation, args.shared_noise,
+                   args.sample_seed)
 
     t = time.perf_counter()
     results = {}
@@ -526,12 +544,14 @@ def main() -> None:
     if args.grid:
         print(f"\ngrid: {args.grid} (per row: a reference, then {GRID_SAMPLES} samples; clay)")
     if args.json:
-        per_object = {c: {"samples": samp[c]["stats"], "prompts": samp[c]["prompts"], "floor": flo[c]["stats"],
+        per_object = {c: {"samples": samp[c]["stats"], "prompts": samp[c]["prompts"], "seeds": samp[c]["seeds"],
+                          "floor": flo[c]["stats"],
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
                "per_category": n, "points": args.points, "generation": gen, "autoguidance": autoguidance, "extract": settings,
                "chart_gap": args.chart_gap, "zero_condition": args.zero_condition, "slots": str(args.slots) if args.slots else None, "prompts": "validation" if args.validation else "reported",
-               "seeds": {"references": ref_seed, "floor": floor_seed, "samples": SAMPLE_SEED},
+               "seeds": {"references": ref_seed, "floor": floor_seed, "samples": args.sample_seed,
+                         "samples_rule": "shared: every prompt at samples" if args.shared_noise else "samples + prompt index"},
                "categories": results, "overall": overall, "components_within": within, "roundtrip": rt, "seconds": timing, "objects": per_object}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
