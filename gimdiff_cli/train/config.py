@@ -122,6 +122,12 @@ class StageConfig:
     # pair stages of patch-encoded runs: grow a zero-initialised pixel head of this width onto the
     # geometry branch as the stage starts, if it has none (models/pixel_head.py); 0: none.
     geometry_head: int = 0
+    # pair stages of patch-encoded runs: add this weight times the squared error of the predicted
+    # x0's neighbouring-pixel position differences (within a chart, in pixel space) to the
+    # geometry loss, with the same per-sample weights (stages.position_gradient_error). Its
+    # minimiser is still the posterior mean; it weighs the error a surface's shape is made of
+    # (bends, flaps at chart borders) more than a shift. 0: off.
+    geometry_gradient_loss: float = 0.0
     # vae and albedo_vae stages: train the decoder alone (encoder and quant_conv frozen, the latent
     # scale kept). The latents stay exactly what they were, so a base and pair already trained on
     # them stay valid: a VAE's reconstruction can be improved after the diffusion stages.
@@ -143,6 +149,9 @@ class StageConfig:
         if self.geometry_head < 0 or (self.geometry_head and self.kind != "pair"):
             raise ValueError(f"geometry_head: want a width >= 0, on pair stages only (kind {self.kind!r}), "
                              f"got {self.geometry_head}")
+        if self.geometry_gradient_loss < 0 or (self.geometry_gradient_loss and self.kind != "pair"):
+            raise ValueError(f"geometry_gradient_loss: want a weight >= 0, on pair stages only (kind {self.kind!r}), "
+                             f"got {self.geometry_gradient_loss}")
         if self.decoder_only and self.kind not in ("vae", "albedo_vae"):
             raise ValueError(f"decoder_only: for vae and albedo_vae stages only (kind {self.kind!r})")
         if self.bleed_target and self.kind != "albedo_vae":

@@ -216,7 +216,7 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     if stage.resolution % factor:
         raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
     stages.grow(models, cfg.stages[: i + 1], cfg.seed)
-    objective = stages.objective(stage.kind, models, stage.decoder_only)
+    objective = stages.objective(stage.kind, models, stage.decoder_only, stage.geometry_gradient_loss)
     stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
     named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
     params = [p for _, p in named]

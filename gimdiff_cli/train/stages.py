@@ -218,9 +218,11 @@ class PairObjective(nn.Module):
     (models/pair.py): those samples' geometry condition is the branch's own x0 from a first pass
     without gradients (on them alone), the others' zeros; None for a pair without it."""
 
-    def __init__(self, pair: nn.Module):
+    def __init__(self, pair: nn.Module, gradient_weight: float = 0.0, patch_size: int | None = None):
         super().__init__()
         self.pair = pair
+        self.gradient_weight = float(gradient_weight)
+        self.patch_size = patch_size  # the patch codec's, for position_gradient_error
 
     def forward(self, xa, xg, t, ctx, target_a, target_g, weight_g=None, self_condition=None):
         condition = None
@@ -237,7 +239,32 @@ class PairObjective(nn.Module):
             lg = F.mse_loss(pg.float(), target_g)
         else:
             lg = ((pg.float() - target_g).square().mean(dim=(1, 2, 3)) * weight_g).mean()
-        return la + lg, {"albedo": la.detach(), "geometry": lg.detach()}
+        logs = {"albedo": la.detach(), "geometry": lg.detach()}  # the logged geometry term: x0 alone
+        if self.gradient_weight:  # in the logged total loss: loss - albedo - geometry
+            lg = lg + self.gradient_weight * (position_gradient_error(pg.float(), target_g, self.patch_size)
+                                              * weight_g).mean()
+        return la + lg, logs
+
+
+def position_gradient_error(pred: torch.Tensor, target: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """(B,) mean squared error of neighbouring-pixel position differences, within the charts.
+
+    pred, target: (B, (G + 1) p^2, h, w) patch-codec latents (models/patch_codec.py: G position
+    channels and the +-1 mask, space-to-depth, times the codec's scale). In pixel space (B, G + 1,
+    h p, w p), the differences x[i, j + 1] - x[i, j] and x[i + 1, j] - x[i, j] of the position
+    channels are compared over the pairs whose two pixels the target marks inside; the sum over
+    channels and pairs is divided by the image's pixel count, so the term keeps its size whatever
+    the atlas's coverage."""
+    p, t = F.pixel_shuffle(pred, patch_size), F.pixel_shuffle(target, patch_size)
+    inside = (t[:, -1:] > 0).to(t.dtype)
+    error = torch.zeros(len(t), dtype=t.dtype, device=t.device)
+    for dim in (2, 3):  # rows, columns
+        n = t.shape[dim] - 1
+        both = inside.narrow(dim, 1, n) * inside.narrow(dim, 0, n)
+        d_pred = p[:, :-1].narrow(dim, 1, n) - p[:, :-1].narrow(dim, 0, n)
+        d_true = t[:, :-1].narrow(dim, 1, n) - t[:, :-1].narrow(dim, 0, n)
+        error = error + ((d_pred - d_true).square() * both).sum(dim=(1, 2, 3))
+    return error / (t.shape[2] * t.shape[3])
 
 
 class BaseObjective(nn.Module):
@@ -252,9 +279,10 @@ class BaseObjective(nn.Module):
         return loss, {"albedo": loss.detach()}
 
 
-def objective(kind: str, models: Models, decoder_only: bool = False) -> nn.Module:
+def objective(kind: str, models: Models, decoder_only: bool = False, gradient_weight: float = 0.0) -> nn.Module:
     """The stage's objective with exactly its trained modules requiring grad (all in train mode);
-    `decoder_only` (VAE stages): of the VAE only its decoder and post_quant_conv."""
+    `decoder_only` (VAE stages): of the VAE only its decoder and post_quant_conv; `gradient_weight`
+    (pair stages of x0-predicting, patch-encoded pairs): the weight of position_gradient_error."""
     models.freeze_all()
     for _, module in models.modules(kind):
         module.requires_grad_(True).train()
@@ -270,7 +298,11 @@ def objective(kind: str, models: Models, decoder_only: bool = False) -> nn.Modul
     if kind == "albedo_vae":
         return AlbedoVAEObjective(models.albedo_vae)
     if kind == "pair":
-        return PairObjective(models.pair)
+        if gradient_weight and models.geometry_prediction != "sample":
+            raise InputError(f"{models.bundle}: geometry_gradient_loss needs the patch geometry encoding (x0 "
+                             "prediction); this bundle's geometry branch predicts " + models.geometry_prediction)
+        patch = int(models.geometry_vae.config.patch_size) if gradient_weight else None
+        return PairObjective(models.pair, gradient_weight, patch)
     return BaseObjective(models.pair.base)
 
 
