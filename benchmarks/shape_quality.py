@@ -20,7 +20,7 @@ Three sets of objects per category, n of each (--per-category):
   j from prompt j mod P (P prompts a category: 4 reported, 2 validation), prompt i's samples drawn
   from seed SAMPLE_SEED + i, extracted with the same settings as the floor. A seed per prompt, so
   that no two samples start from the same noise: the set metrics assume independent draws, and
-  two paraphrases sampled from one noise come out near-copies (session 19: same-noise pairs 1.3-45
+  two paraphrases sampled from one noise come out near-copies (session 19: same-noise pairs 1.2-35
   times closer than other pairs in 9 of 12 categories), which a shared seed turned into P copies of
   n / P shapes. `--shared-noise` gives the protocol of sessions 5-18 (every prompt at SAMPLE_SEED).
 
@@ -406,7 +406,7 @@ def main() -> None:
                     help="the samples' base seed (prompt i draws from it + i); another value measures how much "
                          "the numbers move with the noise alone")
     ap.add_argument("--shared-noise", action="store_true",
-                    help="every prompt's samples from the one seed SAMPLE_SEED (sessions 5-18's protocol; "
+                    help="every prompt's samples from the one seed --sample-seed (sessions 5-18's protocol; "
                          "paraphrases then share their starting noise)")
     ap.add_argument("--validation", action="store_true",
                     help="sample eval_default.py's validation prompts (for choosing settings; report the default set)")
