@@ -34,6 +34,7 @@ def main() -> None:
     import shape_quality as sq
 
     from gimdiff_cli import shape_metrics as sm
+    from gimdiff_cli.api import model_smoothing
     from gimdiff_cli.generate import GenerateRequest, generate
     from gimdiff_cli.models.default import default_model
     from gimdiff_cli.runtime import open_backend
@@ -41,7 +42,7 @@ def main() -> None:
 
     model = args.model or default_model("auto")
     backend = open_backend(model)
-    settings = {**sq.DEFAULT_EXTRACT, **sq.model_smoothing(backend.settings.get("defaults", {}))}
+    settings = {**sq.DEFAULT_EXTRACT, **model_smoothing(backend.settings.get("defaults", {}))}
     rows, doc = [], {}
     for c in CATEGORIES:
         clouds = []  # (noise row, cloud)

@@ -101,9 +101,10 @@ def _convert(path: str | os.PathLike, resolution: int, min_manual_uv: float, gap
     if gap < 1:
         raise InputError(f"chart gap {gap} is too small (want at least 1, so that no 2x2 block touches two charts)")
     mesh = load_mesh(path)
-    without_uvs = int((~usable_uvs(signed_uv_areas(mesh.uv))).sum())
-    if notify is not None and without_uvs > SLOW_UNWRAP_FACES:
-        notify(f"{path}: unwrapping {without_uvs:,} faces without UVs with xatlas (this can take minutes)")
+    if notify is not None:  # (build_charts tells UVs apart again; this count is only for the notice)
+        without_uvs = int((~usable_uvs(signed_uv_areas(mesh.uv))).sum())
+        if without_uvs > SLOW_UNWRAP_FACES:
+            notify(f"{path}: unwrapping {without_uvs:,} faces without UVs with xatlas (this can take minutes)")
     charts = build_charts(mesh)
     if not charts.num_charts:
         raise InputError(f"{path}: no face has a non-zero area")
