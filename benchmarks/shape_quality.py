@@ -15,6 +15,10 @@ Three sets of objects per category, n of each (--per-category):
 - **floor**: a second, disjoint set (seed FLOOR_SEED), converted at the model's resolution as
   `gimdiff convert` does and extracted with `extract_mesh`: what a perfect model of the training
   data would score at this resolution, scored against the references exactly as the samples are.
+- **ideal**: the floor's objects as synth made them, unconverted: what a perfect sampler of the
+  synth distribution scores against n references (COV about 60 %, 1-NNA about 45-50 %, session
+  20), the finite-sample limit of the set metrics; the floor's distance from it is what the
+  representation (conversion at the model's resolution, extraction) costs.
 - **samples**: the model's generations for prompts outside the training captions
   (benchmarks/eval_default.py's reported prompts, never its validation ones), n a category, sample
   j from prompt j mod P (P prompts a category: 4 reported, 2 validation), prompt i's samples drawn
@@ -251,15 +255,20 @@ def samples(backend, categories: list[str], n: int, gen: dict, settings: dict, p
     return out
 
 
-def set_scores(s_clouds, r_clouds, points: int) -> dict:
-    """Generative metrics; a sample without surface stands in as one point at the origin."""
+def filled(clouds, points: int) -> list[np.ndarray]:
+    """Clouds with a stand-in (one point at the origin, `points` times) for a shape without surface."""
     blank = np.zeros((points, 3))
-    s = [blank if x is None else x for x in s_clouds]
-    r = [blank if x is None else x for x in r_clouds]
-    return {**sm.set_metrics(s, r), "empty": sum(x is None for x in s_clouds)}
+    return [blank if x is None else x for x in clouds]
+
+
+def set_scores(s_clouds, r_clouds, points: int, d_rr: np.ndarray | None = None) -> dict:
+    """Generative metrics (`d_rr`: the references' own Chamfer matrix, if known)."""
+    return {**sm.set_metrics(filled(s_clouds, points), filled(r_clouds, points), d_rr),
+            "empty": sum(x is None for x in s_clouds)}
 
 
 def summary(stats: list[dict]) -> dict:
+    """Per-object statistics -> their means over the objects that have them (NaN where none does)."""
     return {k: float(np.nanmean([s[k] for s in stats])) if any(np.isfinite(s[k]) for s in stats) else math.nan
             for k in stats[0]}
 
@@ -344,8 +353,8 @@ HEADER = ["set", "1-NNA", "COV", "MMD (CD x 1e3)", "spread", "speck share", "lon
 
 def rows_for(entry: dict) -> list[list]:
     rows = []
-    for name in ("samples", "floor"):
-        e = entry[name]
+    for name in ("samples", "floor", "ideal"):
+        e = {k: math.nan for k in ("speck", "long", "angle")} | entry[name]
         rows.append([name, pct(e["1-NNA"]), pct(e["COV"]), num(1e3 * e["MMD"]), num(e["spread"]), pct(e["speck"]), pct(e["long"]),
                      num(e["angle"], 1), num(e["components"], 1), pct(e["detached"])])
     r = entry["references"]
@@ -486,7 +495,9 @@ def main() -> None:
     timing["references (synth, convert, sample)"] = time.perf_counter() - t
     log(f"references ready ({timing['references (synth, convert, sample)']:.1f} s)")
     t = time.perf_counter()
-    flo = floor(objects(floor_seed), settings, args.points)
+    floor_sets = objects(floor_seed)
+    flo = floor(floor_sets, settings, args.points)
+    ideal = references(floor_sets, args.points)
     timing["floor (synth, convert, extract)"] = time.perf_counter() - t
     log(f"floor ready ({timing['floor (synth, convert, extract)']:.1f} s)")
     samp = samples(backend, categories, n, gen, settings, args.points, timing, args.validation, args.shared_noise,
@@ -495,11 +506,12 @@ def main() -> None:
     t = time.perf_counter()
     results = {}
     for c in categories:
-        results[c] = {"samples": {**set_scores(samp[c]["clouds"], refs[c]["clouds"], args.points), **summary(samp[c]["stats"])},
-                      "floor": {**set_scores(flo[c]["clouds"], refs[c]["clouds"], args.points), **summary(flo[c]["stats"])},
-                      "references": summary(refs[c]["stats"])}
+        d_rr = sm.chamfer_matrix(filled(refs[c]["clouds"], args.points))
+        results[c] = {name: {**set_scores(group[c]["clouds"], refs[c]["clouds"], args.points, d_rr), **summary(group[c]["stats"])}
+                      for name, group in (("samples", samp), ("floor", flo), ("ideal", ideal))}
+        results[c]["references"] = summary(refs[c]["stats"])
     overall = {name: {k: float(np.nanmean([results[c][name][k] for c in categories])) for k in results[categories[0]][name]}
-               for name in ("samples", "floor", "references")}
+               for name in ("samples", "floor", "ideal", "references")}
     timing["set metrics"] = time.perf_counter() - t
 
     rt, rt_model = None, None
@@ -545,7 +557,7 @@ def main() -> None:
         print(f"\ngrid: {args.grid} (per row: a reference, then {GRID_SAMPLES} samples; clay)")
     if args.json:
         per_object = {c: {"samples": samp[c]["stats"], "prompts": samp[c]["prompts"], "seeds": samp[c]["seeds"],
-                          "floor": flo[c]["stats"],
+                          "floor": flo[c]["stats"], "ideal": ideal[c]["stats"],
                           "references": refs[c]["stats"]} for c in categories}
         doc = {"machine": machine(), "model": str(model), "roundtrip_model": str(rt_model) if rt_model else None,
                "per_category": n, "points": args.points, "generation": gen, "autoguidance": autoguidance, "extract": settings,

@@ -139,10 +139,14 @@ def spread(d_ss: np.ndarray, d_rr: np.ndarray) -> float:
     return mean_off_diagonal(d_ss) / mean_off_diagonal(d_rr)
 
 
-def set_metrics(samples: Sequence[np.ndarray], references: Sequence[np.ndarray]) -> dict[str, float]:
+def set_metrics(samples: Sequence[np.ndarray], references: Sequence[np.ndarray],
+                d_rr: np.ndarray | None = None) -> dict[str, float]:
     """Point clouds of samples and references -> {"1-NNA", "COV", "MMD", "spread"} (fractions,
-    Chamfer, the ratio of `spread`; spread is NaN with fewer than two of either)."""
-    d_sr, d_ss, d_rr = chamfer_matrix(samples, references), chamfer_matrix(samples), chamfer_matrix(references)
+    Chamfer, the ratio of `spread`; spread is NaN with fewer than two of either). `d_rr`, the
+    references' own `chamfer_matrix` when already known: several sets scored against one
+    reference set need it once."""
+    d_sr, d_ss = chamfer_matrix(samples, references), chamfer_matrix(samples)
+    d_rr = chamfer_matrix(references) if d_rr is None else d_rr
     ratio = spread(d_ss, d_rr) if min(len(d_ss), len(d_rr)) >= 2 else float("nan")
     return {"1-NNA": one_nna(d_ss, d_rr, d_sr), "COV": coverage(d_sr), "MMD": mmd(d_sr), "spread": ratio}
 

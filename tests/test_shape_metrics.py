@@ -52,6 +52,15 @@ def test_identical_sets_cover_everything_at_zero_distance_and_read_as_memorised(
     assert out["1-NNA"] == 0.0
 
 
+def test_set_metrics_takes_the_references_matrix_once_computed():
+    s, r = [cloud(k) for k in range(4)], [cloud(10 + k, centre=(0.05, 0.0, 0.0)) for k in range(5)]
+    d_rr = sm.chamfer_matrix(r)
+    assert sm.set_metrics(s, r, d_rr) == sm.set_metrics(s, r)
+    # and it is the one used: references made far from each other read as a collapsed sample set
+    far = sm.set_metrics(s, r, d_rr + 1e3 * (1 - np.eye(5)))
+    assert far["spread"] < 1e-2 * sm.set_metrics(s, r)["spread"]
+
+
 def test_far_apart_sets_are_told_apart():
     s = [cloud(k) for k in range(4)]
     r = [cloud(10 + k, centre=(5.0, 0.0, 0.0)) for k in range(4)]
