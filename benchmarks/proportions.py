@@ -1,7 +1,7 @@
 """Do a model's objects vary in proportion as much as real ones, and does one denoising call keep them?
 
     python benchmarks/proportions.py [--model BUNDLE] [--per-category 24] [--categories chair,lamp]
-        [--timesteps 0,49,300] [--validation] [--work DIR] [--json OUT.json]
+        [--timesteps 0,49,300] [--validation] [--work DIR] [--slots TEMPLATES.json] [--json OUT.json]
 
 Proportions: the extents of an object's bounding box over its longest one (three numbers in
 [0, 1], one of them 1), per axis of the object's own frame (y up).
@@ -134,6 +134,8 @@ def main() -> None:
     ap.add_argument("--timesteps", default="0,49,300", help="one-call timesteps ('' skips the table)")
     ap.add_argument("--validation", action="store_true", help="eval_default.py's validation prompts and their references")
     ap.add_argument("--work", type=Path, help="shape_quality.py's cache folder (references reused)")
+    ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
+                    help="lay the references out with these slot templates (default: those the model card names)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
@@ -156,7 +158,7 @@ def main() -> None:
     tmp = tempfile.TemporaryDirectory(prefix="proportions.") if args.work is None else None
     work = Path(tmp.name) if tmp else args.work
     ref_seed = sq.VALIDATION_SEEDS[0] if args.validation else sq.REF_SEED
-    slots = slot_templates(read_card(model))
+    slots = args.slots or slot_templates(read_card(model))
     sets = (sq.slotted_set(work, ref_seed, categories, args.per_category, resolution, slots) if slots
             else sq.synth_set(work, ref_seed, categories, args.per_category, resolution, 4))
     refs = reference_proportions(sets)

@@ -4,6 +4,7 @@ stream (sampling/streams.py) and its training loss (train/stages.py), on tiny bu
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,15 +138,15 @@ def test_an_x0_stream_that_knows_the_answer_ends_on_it(sampler):
         with_geometry_prediction(pair, schedule, 2, "flow")
 
 
-def pair_inputs(models, t):
-    """A 16 x 16 two-chart GIM, three captions, timesteps t -> (gim, `stages.prepare` pair inputs,
-    the codec's unscaled latent of the batch)."""
+def pair_inputs(models, t, **prepare):
+    """A 16 x 16 two-chart GIM, three captions, timesteps t -> (gim, `stages.prepare` pair inputs
+    (`prepare`: its keyword arguments), the codec's unscaled latent of the batch)."""
     from gimdiff_cli.train import stages
 
     gim = grid_gim(16, 16, chart_cols=2, gap=2)
     batch = {"geometry": model_space_input(gim).repeat(3, 1, 1, 1), "albedo": torch.zeros(3, 3, 16, 16),
              "caption": ["a box", "", "a ball"], "seed": [0, 1, 2], "timestep": t}
-    inputs = stages.prepare("pair", models, batch, torch.device("cpu"))
+    inputs = stages.prepare("pair", models, batch, torch.device("cpu"), **prepare)
     return gim, inputs, models.geometry_vae.encode(batch["geometry"]).latent_dist.mean
 
 
@@ -165,6 +166,36 @@ def test_pair_training_on_patches_targets_x0_with_clamped_weights(patch_bundle):
     assert torch.isfinite(loss) and parts["geometry"] > 0
     with pytest.raises(InputError, match="nothing to train"):
         stages.objective("vae", models)
+
+
+def test_the_x0_weight_cap_is_a_pair_stage_option(patch_bundle, tmp_path):
+    """`geometry_loss_cap`: min(1 / sigma^2, cap) with the stage's cap, through `prepare`; pair
+    stages of x0-predicting branches only; the config's default is the module's."""
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.train import stages
+    from gimdiff_cli.train.config import StageConfig, load_config
+
+    models = stages.open_models(patch_bundle, torch.device("cpu"))
+    t = torch.tensor([models.schedule.num_train_timesteps - 1, 500, 0])
+    inverse_var = 1.0 / (1.0 - float(models.schedule.alphas_cumprod[0]))
+    assert inverse_var > 100  # t = 0 is far above both caps
+    w = stages.sample_loss_weight(models, t, cap=100.0)
+    assert w[0] == pytest.approx(1.0) and w[2] == pytest.approx(100.0)
+    _, default, _ = pair_inputs(models, t)
+    _, capped, _ = pair_inputs(models, t, loss_cap=100.0)
+    assert torch.equal(capped["weight_g"], w)
+    assert float(default["weight_g"][-1]) == pytest.approx(stages.SAMPLE_LOSS_CAP)
+    assert StageConfig(kind="pair").geometry_loss_cap == stages.SAMPLE_LOSS_CAP
+
+    tiny = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+    assert load_config(tiny, ["stages.3.geometry_loss_cap=50"]).stages[3].geometry_loss_cap == 50
+    for bad in ("stages.3.geometry_loss_cap=0.5", "stages.0.geometry_loss_cap=50"):  # below 1; a vae stage
+        with pytest.raises(InputError, match="geometry_loss_cap"):
+            load_config(tiny, [bad])
+    stages.objective("pair", models, loss_cap=50.0)  # x0 patches: fine
+    vae_bundle, _ = init_model(write_tiny_sd(tmp_path / "sd", "sd21"), tmp_path / "vae_bundle")
+    with pytest.raises(InputError, match="geometry_loss_cap needs the patch"):
+        stages.objective("pair", stages.open_models(vae_bundle, torch.device("cpu")), loss_cap=50.0)
 
 
 def test_a_patch_bundle_exports_to_onnx_and_generates_the_same(patch_bundle, tmp_path):

@@ -128,6 +128,11 @@ class StageConfig:
     # minimiser is still the posterior mean; it weighs the error a surface's shape is made of
     # (bends, flaps at chart borders) more than a shift. 0: off.
     geometry_gradient_loss: float = 0.0
+    # pair stages of patch-encoded runs: the cap of the x0 loss's per-sample weight min(1 / sigma^2,
+    # cap) (stages.sample_loss_weight). The default 5 is min-SNR's; higher weighs the low-noise
+    # timesteps, where sampling takes its last x0 (t = 49 of 20 steps, 1 / sigma^2 = 20), closer
+    # to the v-loss of the same network (1 / sigma^2 reaches 1176 at t = 0 on SD's schedule).
+    geometry_loss_cap: float = 5.0
     # vae and albedo_vae stages: train the decoder alone (encoder and quant_conv frozen, the latent
     # scale kept). The latents stay exactly what they were, so a base and pair already trained on
     # them stay valid: a VAE's reconstruction can be improved after the diffusion stages.
@@ -152,6 +157,9 @@ class StageConfig:
         if self.geometry_gradient_loss < 0 or (self.geometry_gradient_loss and self.kind != "pair"):
             raise ValueError(f"geometry_gradient_loss: want a weight >= 0, on pair stages only (kind {self.kind!r}), "
                              f"got {self.geometry_gradient_loss}")
+        if not self.geometry_loss_cap >= 1 or (self.geometry_loss_cap != 5.0 and self.kind != "pair"):
+            raise ValueError(f"geometry_loss_cap: want a cap >= 1 (1 / sigma^2 is 1 at pure noise), on pair stages "
+                             f"only (kind {self.kind!r}), got {self.geometry_loss_cap}")
         if self.decoder_only and self.kind not in ("vae", "albedo_vae"):
             raise ValueError(f"decoder_only: for vae and albedo_vae stages only (kind {self.kind!r})")
         if self.bleed_target and self.kind != "albedo_vae":

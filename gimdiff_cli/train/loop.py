@@ -216,7 +216,8 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
     if stage.resolution % factor:
         raise InputError(f"stages.{i}: resolution {stage.resolution} is not a multiple of the VAE factor {factor}")
     stages.grow(models, cfg.stages[: i + 1], cfg.seed)
-    objective = stages.objective(stage.kind, models, stage.decoder_only, stage.geometry_gradient_loss)
+    objective = stages.objective(stage.kind, models, stage.decoder_only, stage.geometry_gradient_loss,
+                                 stage.geometry_loss_cap)
     stages.set_gradient_checkpointing(stage.kind, models, cfg.gradient_checkpointing)
     named = [(n, p) for n, p in objective.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
@@ -277,7 +278,8 @@ def _run_stage(cfg: TrainConfig, i: int, offset: int, models: stages.Models, ite
         for j in range(stage.grad_accum):
             sync = j == stage.grad_accum - 1 or dist.world == 1
             with (contextlib.nullcontext() if sync else model.no_sync()), autocast:
-                inputs = stages.prepare(stage.kind, models, next(batches), dist.device, encodings)
+                inputs = stages.prepare(stage.kind, models, next(batches), dist.device, encodings,
+                                        stage.geometry_loss_cap)
                 loss, part = model(**inputs)
             (loss / stage.grad_accum).backward()
             acc[0] += loss.detach().double() / stage.grad_accum

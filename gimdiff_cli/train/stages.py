@@ -279,10 +279,12 @@ class BaseObjective(nn.Module):
         return loss, {"albedo": loss.detach()}
 
 
-def objective(kind: str, models: Models, decoder_only: bool = False, gradient_weight: float = 0.0) -> nn.Module:
+def objective(kind: str, models: Models, decoder_only: bool = False, gradient_weight: float = 0.0,
+              loss_cap: float | None = None) -> nn.Module:
     """The stage's objective with exactly its trained modules requiring grad (all in train mode);
     `decoder_only` (VAE stages): of the VAE only its decoder and post_quant_conv; `gradient_weight`
-    (pair stages of x0-predicting, patch-encoded pairs): the weight of position_gradient_error."""
+    (pair stages of x0-predicting, patch-encoded pairs): the weight of position_gradient_error;
+    `loss_cap` (the same stages; None: SAMPLE_LOSS_CAP) is checked here and applied by `prepare`."""
     models.freeze_all()
     for _, module in models.modules(kind):
         module.requires_grad_(True).train()
@@ -298,9 +300,12 @@ def objective(kind: str, models: Models, decoder_only: bool = False, gradient_we
     if kind == "albedo_vae":
         return AlbedoVAEObjective(models.albedo_vae)
     if kind == "pair":
-        if gradient_weight and models.geometry_prediction != "sample":
-            raise InputError(f"{models.bundle}: geometry_gradient_loss needs the patch geometry encoding (x0 "
-                             "prediction); this bundle's geometry branch predicts " + models.geometry_prediction)
+        for name, value, default in (("geometry_gradient_loss", gradient_weight, 0.0),
+                                     ("geometry_loss_cap", SAMPLE_LOSS_CAP if loss_cap is None else loss_cap,
+                                      SAMPLE_LOSS_CAP)):
+            if value != default and models.geometry_prediction != "sample":
+                raise InputError(f"{models.bundle}: {name} needs the patch geometry encoding (x0 prediction); "
+                                 "this bundle's geometry branch predicts " + models.geometry_prediction)
         patch = int(models.geometry_vae.config.patch_size) if gradient_weight else None
         return PairObjective(models.pair, gradient_weight, patch)
     return BaseObjective(models.pair.base)
@@ -356,11 +361,12 @@ def self_condition_draws(seeds: list[int], device) -> torch.Tensor:
 SAMPLE_LOSS_CAP = 5.0
 
 
-def sample_loss_weight(models: Models, t: torch.Tensor) -> torch.Tensor:
-    """(B,) float32 min(1 / sigma_t^2, SAMPLE_LOSS_CAP) / scaling_factor^2 for the training timesteps t."""
+def sample_loss_weight(models: Models, t: torch.Tensor, cap: float = SAMPLE_LOSS_CAP) -> torch.Tensor:
+    """(B,) float32 min(1 / sigma_t^2, cap) / scaling_factor^2 for the training timesteps t (a
+    stage's `geometry_loss_cap`, SAMPLE_LOSS_CAP by default)."""
     abar = torch.tensor(models.schedule.alphas_cumprod, dtype=torch.float64, device=t.device)[t]
     scale = float(models.module("geometry_vae").config.scaling_factor)
-    return ((1.0 / (1.0 - abar).clamp_min(1e-12)).clamp_max(SAMPLE_LOSS_CAP) / scale**2).float()
+    return ((1.0 / (1.0 - abar).clamp_min(1e-12)).clamp_max(cap) / scale**2).float()
 
 
 def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, prediction: str | None = None):
@@ -374,8 +380,10 @@ def _noised(models: Models, z: torch.Tensor, noise: torch.Tensor, t: torch.Tenso
 
 
 @torch.no_grad()
-def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodings=None) -> dict:
-    """A collated batch (data.collate) -> the objective's keyword inputs, on `device`.
+def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodings=None,
+            loss_cap: float = SAMPLE_LOSS_CAP) -> dict:
+    """A collated batch (data.collate) -> the objective's keyword inputs, on `device`. loss_cap:
+    the stage's `geometry_loss_cap` (x0-predicting geometry branches).
     encodings: the stage's cache.FrozenEncodings (None: encode everything afresh). An albedo_vae
     batch with "albedo_target" (a `bleed_target` stage's, data.GIMDataset) reconstructs toward it."""
     enc = encodings or FrozenEncodings(models.text, models.vaes)
@@ -415,7 +423,7 @@ def prepare(kind: str, models: Models, batch: dict, device: torch.device, encodi
     xg, target_g = _noised(models, latents("geometry_vae", eps_g), noise_g, t, models.geometry_prediction)
     out = {"xa": xa, "xg": xg, "t": t, "ctx": ctx, "target_a": target_a, "target_g": target_g}
     if models.geometry_prediction == "sample":
-        out["weight_g"] = sample_loss_weight(models, t)
+        out["weight_g"] = sample_loss_weight(models, t, loss_cap)
     if models.pair.geometry_self_condition:
         out["self_condition"] = self_condition_draws(seeds, device)
     return out
