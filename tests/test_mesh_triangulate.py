@@ -263,3 +263,33 @@ def test_crease_normals_keep_hard_edges_and_smooth_the_rest():
     assert np.array_equal(np.unique(hard.vertices, axis=0), np.unique(smooth.vertices, axis=0)), "positions kept"
     # A gently curved sheet keeps one vertex per pixel.
     assert len(extract_mesh(grid_gim(8, 8), crease_angle=30).parts[0].vertices) == 64
+
+
+@pytest.mark.parametrize("scale, offset", [(1e-20, 0.0), (3e-8, 0.0), (0.3, 0.0), (1e12, 0.0), (1e30, 0.0),
+                                           (1.0, 1e4), (1e12, 3e14)])
+def test_extraction_does_not_depend_on_the_units(scale, offset):
+    """A GIM at any scale, or far from the origin, gives the mesh of the unit one, in its own
+    units: float32 extraction arithmetic runs in a unit frame (no faces lost to overflow or
+    underflow, no warnings)."""
+    import warnings
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    gim = grid_gim(24, 26, chart_cols=2, gap=2)
+    settings = dict(stitch=True, smooth=2, crease_angle=60.0)
+    unit = extract_mesh(gim, **settings)
+    moved = replace(gim, xyz=np.where(gim.mask[..., None], gim.xyz.astype(np.float64) * scale + offset, 0)
+                    .astype(np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow in numpy is a RuntimeWarning
+        mesh = extract_mesh(moved, **settings)
+    assert mesh.num_faces == unit.num_faces and len(mesh.parts) == len(unit.parts)
+    for got, want in zip(mesh.parts, unit.parts):
+        back = (got.vertices.astype(np.float64) - offset) / scale
+        size = np.ptp(want.vertices, axis=0).max()
+        tol = 1e-5 * size + 2 * np.spacing(np.float32(abs(offset))) / scale
+        assert np.abs(cKDTree(want.vertices).query(back)[0]).max() <= tol
+        assert np.allclose(np.abs((got.normals * want.normals[cKDTree(want.vertices).query(back)[1]]).sum(1)).min(),
+                           1.0, atol=1e-3)
+        assert got.vertices.dtype == np.float32

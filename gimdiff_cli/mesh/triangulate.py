@@ -342,7 +342,7 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
     pixels, neighbours across a crease sharper than `smooth_crease_angle` degrees not counting
     (180: no crease test); `max_edge_ratio` is the jump guard
     (0 = off) and `diagonal` the split rule of full 2x2 blocks (triangulate_gim)."""
-    xyz = gim.xyz
+    xyz, scale, offset = _unit_frame(gim.xyz, gim.mask)
     if smooth > 0:
         from gimdiff_cli.mesh.smooth import smooth_positions
 
@@ -368,7 +368,41 @@ def extract_mesh(gim, merge_parts: bool = False, normals: bool = True, stitch: b
             mesh = _tidy(decimate(mesh, max_faces))
     if merge_parts:
         mesh = mesh.merged()
-    return mesh.with_normals(crease_angle) if normals else mesh
+    mesh = mesh.with_normals(crease_angle) if normals else mesh
+    if scale == 1.0 and not offset.any():
+        return mesh
+    return replace(mesh, parts=[replace(p, vertices=(p.vertices * scale + offset).astype(p.vertices.dtype))
+                                for p in mesh.parts])
+
+
+# Extraction's arithmetic is float32 (cross products, squared lengths and areas): past lengths of
+# about 1e9 their fourth powers overflow, and under about 1e-10 they underflow (a chair GIM at 1e12
+# lost 10 of 2167 faces, at 1e-20 or 1e18 all of them). It runs on the positions brought to an
+# extent in [1, 2) by a power of two (exact: the same bits, shifted) and, for an object far from
+# the origin, moved to it; the parts go back to the GIM's units at the end.
+FAR_FROM_ORIGIN = 4.0  # in extents: a centre farther than this is moved to the origin
+
+
+def _unit_frame(xyz: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """(H, W, 3) positions -> (positions with their valid pixels' extent in [1, 2), scale, offset
+    (3,) float64) such that xyz = result * scale + offset. Unit-box GIMs (every generated one)
+    come back as they are, scale 1 and offset 0."""
+    offset = np.zeros(3)
+    inside = xyz[mask].astype(np.float64)
+    inside = inside[np.isfinite(inside).all(axis=1)]
+    if not len(inside):
+        return xyz, 1.0, offset
+    lo, hi = inside.min(axis=0), inside.max(axis=0)
+    extent = float((hi - lo).max())
+    if not 0 < extent < np.inf:
+        return xyz, 1.0, offset
+    scale = 2.0 ** np.floor(np.log2(extent))
+    centre = (lo + hi) / 2
+    if np.abs(centre).max() > FAR_FROM_ORIGIN * extent:
+        offset = centre.astype(xyz.dtype).astype(np.float64)  # representable in the GIM's dtype
+    if scale == 1.0 and not offset.any():
+        return xyz, 1.0, offset
+    return ((xyz.astype(np.float64) - offset) / scale).astype(xyz.dtype), float(scale), offset
 
 
 def _tidy(mesh: MeshParts) -> MeshParts:
