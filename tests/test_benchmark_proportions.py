@@ -15,14 +15,30 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 @pytest.fixture(scope="module")
 def prop():
-    saved = dict(os.environ)  # benchmarks/_common.py sets thread variables for its scripts
+    """The benchmark module, imported as its scripts import each other (benchmarks/ on sys.path),
+    and everything it changed undone afterwards: benchmarks/ holds an onnx.py that would shadow
+    the onnx package for every later test, and _common.py sets thread variables."""
+    try:
+        import onnx  # noqa: F401  (the package first: an import while benchmarks/ leads sys.path gets onnx.py)
+    except ImportError:
+        pass
+    saved_env, saved_path = dict(os.environ), list(sys.path)
     sys.path.insert(0, str(BENCHMARKS))
     try:
         yield importlib.import_module("proportions")
     finally:
-        sys.path.remove(str(BENCHMARKS))
+        sys.path[:] = saved_path
         os.environ.clear()
-        os.environ.update(saved)
+        os.environ.update(saved_env)
+        for name, module in list(sys.modules.items()):
+            if Path(getattr(module, "__file__", None) or "/").resolve().parent == BENCHMARKS:
+                del sys.modules[name]
+
+
+def test_the_onnx_package_stays_itself_beside_the_benchmarks(prop):
+    onnx = pytest.importorskip("onnx")
+    assert str(BENCHMARKS) in sys.path  # the benchmark's own path entry, while it is in use
+    assert Path(onnx.__file__).resolve().parent != BENCHMARKS
 
 
 def test_proportions_are_extents_over_the_longest(prop):
