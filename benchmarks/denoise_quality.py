@@ -76,17 +76,50 @@ def encode(bundle, paths, captions, resolution: int, azimuth: str):
     return zg, za, ctx
 
 
-def one_call(bundle, schedule, zg, za, ctx, t: int):
-    """Both latents noised to t (seeded by t), one pair call -> (x_t geometry, x0 geometry)."""
+def noised(schedule, zg, za, t: int):
+    """Both latents noised to t, from one generator seeded by t -> (x_t albedo, x_t geometry)."""
     import torch
 
     a, s = schedule.alpha_sigma(t)
     g = torch.Generator().manual_seed(t)
     xa = a * za + s * torch.randn(za.shape, generator=g)
     xg = a * zg + s * torch.randn(zg.shape, generator=g)
+    return xa, xg
+
+
+def one_call(bundle, schedule, zg, za, ctx, t: int):
+    """Both latents noised to t (seeded by t), one pair call -> (x_t geometry, x0 geometry)."""
+    import torch
+
+    xa, xg = noised(schedule, zg, za, t)
     with torch.no_grad():
         _, x0 = bundle.pair(xa, xg, torch.full((len(zg),), t), ctx)
     return xg, x0
+
+
+def descent(bundle, schedule, zg, za, ctx, t0: int, grid) -> torch.Tensor:
+    """Both latents noised to t0 as `one_call` noises them, then deterministic DDIM (eta 0, no
+    guidance) down the sampling grid's timesteps <= t0 (`grid`: descending, e.g. the 20 trailing
+    steps 999 ... 49) -> the geometry x0 of the last call, as a sample's. From t0 = grid[-1] it is
+    one_call's x0; the calls after the first show what the trajectory adds to what the model read at t0."""
+    import torch
+
+    from gimdiff_cli.sampling.schedule import prediction_to_x0_eps
+
+    ts = [int(t) for t in grid if int(t) <= t0]
+    if not ts or ts[0] != t0:
+        raise ValueError(f"t0 {t0} is not a timestep of the grid {list(grid)}")
+    xa, xg = noised(schedule, zg, za, t0)
+    with torch.no_grad():
+        for i, t in enumerate(ts):
+            a, s = schedule.alpha_sigma(t)
+            pa, x0g = bundle.pair(xa, xg, torch.full((len(zg),), t), ctx)
+            if i + 1 == len(ts):
+                return x0g
+            x0a, eps_a = prediction_to_x0_eps(pa, xa, a, s, schedule.prediction_type)
+            eps_g = (xg - a * x0g) / s
+            a_next, s_next = schedule.alpha_sigma(ts[i + 1])
+            xa, xg = a_next * x0a + s_next * eps_a, a_next * x0g + s_next * eps_g
 
 
 def box_filtered(codec, xg, truth_latents, alpha: float):

@@ -1,7 +1,8 @@
 """Do a model's objects vary in proportion as much as real ones, and does one denoising call keep them?
 
     python benchmarks/proportions.py [--model BUNDLE] [--per-category 24] [--categories chair,lamp]
-        [--timesteps 0,49,300] [--validation] [--work DIR] [--slots TEMPLATES.json] [--json OUT.json]
+        [--timesteps 0,49,300] [--descent 149,299,499] [--validation] [--work DIR] [--slots TEMPLATES.json]
+        [--json OUT.json]
 
 Proportions: the extents of an object's bounding box over its longest one (three numbers in
 [0, 1], one of them 1), per axis of the object's own frame (y up).
@@ -17,6 +18,10 @@ Proportions: the extents of an object's bounding box over its longest one (three
   read from that x0 on the true ones (1 ideal; 0.5: x0 moves each object only half way from the
   category's mean proportions to its own) and their correlation. `clean` decodes the true latents
   with no call at all: what the extraction itself keeps.
+- **descent** (`--descent`, timesteps of the bundle's sampling grid, e.g. 149,299,499 of the 20
+  trailing steps): the same noised references, then deterministic DDIM down the rest of the grid
+  (denoise_quality.py's `descent`), the same slope: below the one-call slope at t0 if the later
+  steps shrink again what the model read at t0, equal if the trajectory keeps it.
 
 Axes whose references vary by less than MIN_STD are left out (the longest axis, which is 1 for
 every object, among them). Session 20 found the default model's samples at about half the
@@ -98,8 +103,9 @@ def sample_proportions(backend, categories, n: int, settings: dict, validation: 
 
 
 def one_call_proportions(bundle_path: Path, sets, timesteps: list[int], settings: dict,
-                         validation: bool) -> dict[str, dict[str, np.ndarray]]:
-    """category -> {"clean" or str(t): (n, 3) proportions of the one-call x0 (module docstring)."""
+                         validation: bool, descents: list[int] = ()) -> dict[str, dict[str, np.ndarray]]:
+    """category -> {"clean", str(t) or f"descent {t0}": (n, 3) proportions of the one-call x0, or
+    of the x0 at the end of a descent from t0 (module docstring)."""
     import denoise_quality as dq
 
     from gimdiff_cli.mesh import extract_mesh
@@ -110,6 +116,9 @@ def one_call_proportions(bundle_path: Path, sets, timesteps: list[int], settings
     schedule = Schedule.from_config(bundle.scheduler_config)
     azimuth = bundle.index.get("geometry", {}).get("azimuth", "cossin")
     resolution = int(bundle.index.get("defaults", {}).get("resolution", 64))
+    grid = schedule.sampling_timesteps(int(bundle.index.get("defaults", {}).get("steps", 20)))
+    if any(t0 not in grid for t0 in descents):
+        raise SystemExit(f"--descent: want timesteps of the sampling grid {grid.tolist()}")
 
     def read(latents) -> np.ndarray:
         return np.array([mesh_proportions(extract_mesh(g, **settings))
@@ -122,6 +131,8 @@ def one_call_proportions(bundle_path: Path, sets, timesteps: list[int], settings
         out[c] = {"clean": read(zg)}
         for t in timesteps:
             out[c][str(t)] = read(dq.one_call(bundle, schedule, zg, za, ctx, t)[1])
+        for t0 in descents:
+            out[c][f"descent {t0}"] = read(dq.descent(bundle, schedule, zg, za, ctx, t0, grid))
         sq.log(f"one call: {c} done")
     return out
 
@@ -132,6 +143,7 @@ def main() -> None:
     ap.add_argument("--per-category", type=int, default=24)
     ap.add_argument("--categories", default="all", help="comma list, or all")
     ap.add_argument("--timesteps", default="0,49,300", help="one-call timesteps ('' skips the table)")
+    ap.add_argument("--descent", default="", help="timesteps of the sampling grid to descend from ('' none; e.g. 149,299,499)")
     ap.add_argument("--validation", action="store_true", help="eval_default.py's validation prompts and their references")
     ap.add_argument("--work", type=Path, help="shape_quality.py's cache folder (references reused)")
     ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
@@ -167,14 +179,16 @@ def main() -> None:
 
     timesteps = [int(t) for t in args.timesteps.split(",") if t.strip()]
     calls, torch_model = {}, sq.roundtrip_model(Path(model))
-    if timesteps and torch_model is not None:
-        calls = one_call_proportions(torch_model, sets, timesteps, settings, args.validation)
+    descents = [int(t) for t in args.descent.split(",") if t.strip()]
+    if (timesteps or descents) and torch_model is not None:
+        calls = one_call_proportions(torch_model, sets, timesteps, settings, args.validation, descents)
     slopes = {c: {k: slope_row(v, refs[c]) for k, v in calls[c].items()} for c in calls}
 
     print(f"machine: {machine()}\nmodel: {model}; {args.per_category} samples and references a category "
           f"({'validation' if args.validation else 'reported'} prompts)\n")
-    keys = ["clean", *map(str, timesteps)] if calls else []
-    header = ["category", "samples' std / references'", "mean shift"] + [f"one call {k}: slope (corr)" for k in keys]
+    keys = ["clean", *map(str, timesteps), *(f"descent {t0}" for t0 in descents)] if calls else []
+    header = ["category", "samples' std / references'", "mean shift"] + [
+        f"{k if k.startswith('descent') else 'one call ' + k}: slope (corr)" for k in keys]
     rows = []
     for c in categories:
         s = spread[c]
@@ -186,7 +200,7 @@ def main() -> None:
     print(table(header, rows))
     if args.json:
         doc = {"machine": machine(), "model": str(model), "per_category": args.per_category,
-               "prompts": "validation" if args.validation else "reported", "timesteps": timesteps,
+               "prompts": "validation" if args.validation else "reported", "timesteps": timesteps, "descents": descents,
                "spread": spread, "mean_std_ratio": mean_ratio, "one_call": slopes,
                "proportions": {c: {"references": refs[c].tolist(), "samples": samples[c].tolist()} for c in categories}}
         args.json.parent.mkdir(parents=True, exist_ok=True)

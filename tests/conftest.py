@@ -9,9 +9,11 @@ import os
 # subprocesses inherit it.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import importlib
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ from gimdiff_cli.gim import GeometryImage
 REPO = Path(__file__).resolve().parents[1]
 VALIDATOR = REPO / "tests" / "validator"
 SHARED_MESHES = REPO.parent / "shared" / "meshes"
+BENCHMARKS = REPO / "benchmarks"
 
 
 def grid_gim(h: int, w: int, chart_cols: int = 1, gap: int = 0, seed: int = 0) -> GeometryImage:
@@ -48,6 +51,29 @@ def _private_cache(tmp_path_factory):
     """Optimised onnxruntime graphs (runtime/onnx_session.py) go to a folder of this run, not the
     user's ~/.cache; subprocesses (the CLI tests) inherit it."""
     os.environ["GIMDIFF_CACHE_DIR"] = str(tmp_path_factory.mktemp("gimdiff-cache"))
+
+
+@pytest.fixture(scope="module")
+def benchmarks():
+    """`benchmarks(name)` imports a benchmark script as the scripts import each other (benchmarks/
+    on sys.path); everything that changed is undone after the module's tests: benchmarks/ holds an
+    onnx.py that would shadow the onnx package for every later test, and _common.py sets thread
+    variables."""
+    try:
+        import onnx  # noqa: F401  (the package first: an import while benchmarks/ leads sys.path gets onnx.py)
+    except ImportError:
+        pass
+    saved_env, saved_path = dict(os.environ), list(sys.path)
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        yield importlib.import_module
+    finally:
+        sys.path[:] = saved_path
+        os.environ.clear()
+        os.environ.update(saved_env)
+        for name, module in list(sys.modules.items()):
+            if Path(getattr(module, "__file__", None) or "/").resolve().parent == BENCHMARKS:
+                del sys.modules[name]
 
 
 @pytest.fixture(scope="session")

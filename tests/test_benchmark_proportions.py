@@ -2,37 +2,18 @@
 
 from __future__ import annotations
 
-import importlib
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+from conftest import BENCHMARKS
 
 
 @pytest.fixture(scope="module")
-def prop():
-    """The benchmark module, imported as its scripts import each other (benchmarks/ on sys.path),
-    and everything it changed undone afterwards: benchmarks/ holds an onnx.py that would shadow
-    the onnx package for every later test, and _common.py sets thread variables."""
-    try:
-        import onnx  # noqa: F401  (the package first: an import while benchmarks/ leads sys.path gets onnx.py)
-    except ImportError:
-        pass
-    saved_env, saved_path = dict(os.environ), list(sys.path)
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        yield importlib.import_module("proportions")
-    finally:
-        sys.path[:] = saved_path
-        os.environ.clear()
-        os.environ.update(saved_env)
-        for name, module in list(sys.modules.items()):
-            if Path(getattr(module, "__file__", None) or "/").resolve().parent == BENCHMARKS:
-                del sys.modules[name]
+def prop(benchmarks):
+    return benchmarks("proportions")
 
 
 def test_the_onnx_package_stays_itself_beside_the_benchmarks(prop):
@@ -68,3 +49,26 @@ def test_spread_leaves_out_the_longest_axis_and_reads_a_collapse(prop):
     assert row["axes"] == [0, 2]  # axis 1 is the longest for every object: no spread to keep
     assert np.allclose(row["std_ratio"], 0.25)
     assert np.allclose(row["mean_shift"], 0.0, atol=1e-12)
+
+
+def test_a_descent_from_the_grids_last_step_is_one_call_and_more_steps_change_it(benchmarks):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("diffusers")
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.sampling.schedule import Schedule
+
+    dq = benchmarks("denoise_quality")
+    bundle = load_bundle(BENCHMARKS.parent / "gimdiff_cli" / "assets" / "default_model" / "torch")
+    schedule = Schedule.from_config(bundle.scheduler_config)
+    grid = schedule.sampling_timesteps(20)
+    g = torch.Generator().manual_seed(0)
+    zg = 0.16 * torch.randn((2, bundle.pair.geometry_channels, 16, 16), generator=g)
+    za = torch.randn((2, bundle.pair.base.config.in_channels, 16, 16), generator=g)
+    ctx = bundle.text.encode(["a wooden chair", "a desk lamp"]).float()
+    _, x0 = dq.one_call(bundle, schedule, zg, za, ctx, int(grid[-1]))
+    assert torch.equal(dq.descent(bundle, schedule, zg, za, ctx, int(grid[-1]), grid), x0)
+    three = dq.descent(bundle, schedule, zg, za, ctx, int(grid[-3]), grid)
+    assert three.shape == x0.shape and torch.isfinite(three).all()
+    assert (three - x0).abs().max() > 1e-3  # two more calls from another start: another x0
+    with pytest.raises(ValueError, match="not a timestep of the grid"):
+        dq.descent(bundle, schedule, zg, za, ctx, int(grid[-1]) + 1, grid)
