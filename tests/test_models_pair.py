@@ -273,6 +273,35 @@ def test_config_rebuilds_the_same_pair():
         CollaborativeUNet.from_config({k: v for k, v in cfg.items() if k != "geometry"})
 
 
+@pytest.mark.parametrize("name", ["sd15", "sd21"])
+def test_a_wider_geometry_branch_pairs_block_for_block(name):
+    pair = make_pair(name, geometry_width=2)
+    assert list(pair.geometry.config.block_out_channels) == [64, 128]
+    assert len(pair.communication) == count_blocks(pair.base) == count_blocks(pair.geometry)
+    first = pair.communication[0]
+    assert (first.geometry_to_base.in_features, first.geometry_to_base.out_features) == (32 + 64, 32)
+    assert (first.base_to_geometry.in_features, first.base_to_geometry.out_features) == (32 + 64, 64)
+    xb, xg, t, ctx = inputs(pair)
+    with torch.no_grad():  # zero exchange: each branch is itself, the base exactly the pretrained UNet
+        pred_b, pred_g = pair(xb, xg, t, ctx)
+        assert torch.allclose(pred_b, pair.base(xb, t, ctx).sample, atol=1e-6)
+        assert torch.allclose(pred_g, pair.geometry(xg, t, ctx).sample, atol=1e-6)
+    randomize_communication(pair)
+    with torch.no_grad():
+        b1, g1 = pair(xb, xg, t, ctx)
+        b2, _ = pair(xb, torch.randn_like(xg), t, ctx)
+        _, g3 = pair(torch.randn_like(xb), xg, t, ctx)
+    assert (b1 - b2).abs().max() > 1e-4 and (g1 - g3).abs().max() > 1e-4
+    again = CollaborativeUNet.from_config(json.loads(json.dumps(pair.config)))
+    again.load_state_dict(pair.state_dict())
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(pair(xb, xg, t, ctx), again(xb, xg, t, ctx)))
+    with pytest.raises(ValueError, match="whole number"):
+        make_pair(name, geometry_width=0)
+    with pytest.raises(ValueError, match="holds its own widths"):
+        CollaborativeUNet(pair.base, GEO, geometry_config=pair.config["geometry"], geometry_width=2)
+
+
 def test_unsupported_bases_and_inputs_are_rejected():
     with pytest.raises(ValueError, match="class_embed_type"):
         CollaborativeUNet.from_base(UNet2DConditionModel(**SD15, class_embed_type="timestep"), GEO)

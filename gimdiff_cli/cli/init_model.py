@@ -23,15 +23,17 @@ from gimdiff_cli.cli._output import message, written
 @click.option("--geometry-self-condition", is_flag=True,
               help="patch only: the geometry branch also reads its own previous x0 estimate (self-conditioning; "
                    "docs/training.md).")
+@click.option("--geometry-width", default=1, show_default=True, type=click.IntRange(min=1),
+              help="The geometry branch this many times as wide as the base (1: the paper's clone; docs/training.md).")
 def init_model(base: str, output: str, geometry_cross_attention: bool, seed: int, geometry_encoding: str,
-               geometry_scale: float, geometry_self_condition: bool) -> None:
+               geometry_scale: float, geometry_self_condition: bool, geometry_width: int) -> None:
     """Pair the base's frozen UNet with a fresh geometry clone, a fresh geometry VAE and zero
     exchange layers, ready for `gimdiff train`."""
     from gimdiff_cli.models.init_model import init_model as build
 
     path, warnings = build(base, output, geometry_cross_attention=geometry_cross_attention, seed=seed,
                            geometry_encoding=geometry_encoding, geometry_scale=geometry_scale,
-                           geometry_self_condition=geometry_self_condition)
+                           geometry_self_condition=geometry_self_condition, geometry_width=geometry_width)
     for w in warnings:
         message(f"warning: {base}: {w}")
     import json

@@ -57,7 +57,7 @@ GEOMETRY_ENCODINGS = ("vae", "patch")
 def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_channels: int = 4,
                geometry_cross_attention: bool = False, seed: int = 0,
                geometry_encoding: str = "vae", geometry_scale: float = 1.0,
-               geometry_self_condition: bool = False) -> tuple[Path, list[str]]:
+               geometry_self_condition: bool = False, geometry_width: int = 1) -> tuple[Path, list[str]]:
     """Build and save the bundle; returns (bundle path, warnings).
 
     geometry_encoding: "vae" (the paper's: a fresh geometry VAE shaped like the base's, trained by
@@ -67,7 +67,9 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     geometry_scale: the patch codec's scaling_factor (patch values x scale before diffusion; 1 keeps
     them in [-1, 1]); a geometry VAE measures its own scale when trained.
     geometry_self_condition: the geometry branch also reads its previous x0 estimate (models/pair.py;
-    patch only: the branch that predicts x0)."""
+    patch only: the branch that predicts x0).
+    geometry_width: the geometry branch this many times as wide as the base (models/pair.py; 1:
+    the paper's architectural clone)."""
     if geometry_encoding not in GEOMETRY_ENCODINGS:
         raise InputError(f"geometry encoding {geometry_encoding!r}: want one of {', '.join(GEOMETRY_ENCODINGS)}")
     if not geometry_scale > 0:
@@ -76,6 +78,8 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
         raise InputError("a geometry scale is for the patch encoding only (a geometry VAE measures its own)")
     if geometry_self_condition and geometry_encoding != "patch":
         raise InputError("geometry self-conditioning is for the patch encoding only (its branch predicts x0)")
+    if int(geometry_width) != geometry_width or geometry_width < 1:
+        raise InputError(f"geometry width {geometry_width}: want a whole number >= 1")
     import torch
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
@@ -113,7 +117,8 @@ def init_model(sd_dir: Path, out: Path, *, position_channels: int = 4, latent_ch
     latent_channels = int(geometry_vae.config.latent_channels)
     pair = CollaborativeUNet.from_base(base, geometry_channels=latent_channels,
                                        geometry_cross_attention=geometry_cross_attention,
-                                       geometry_self_condition=geometry_self_condition)
+                                       geometry_self_condition=geometry_self_condition,
+                                       geometry_width=int(geometry_width))
     sample = int(base.config.sample_size)
     settings = {
         "source": {"base": str(sd_dir)},

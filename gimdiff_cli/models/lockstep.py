@@ -78,12 +78,13 @@ def transformer_blocks(unet: Any) -> list[BasicTransformerBlock]:
 
 
 def structure(unet: Any) -> list[tuple]:
-    """What must agree between the two branches for them to pair: block types, widths, layer counts."""
+    """What must agree between the two branches for them to pair: block types and layer counts
+    (not widths: the exchange layers map between the branches' widths)."""
     stages = list(unet.down_blocks) + ([unet.mid_block] if unet.mid_block is not None else []) + list(unet.up_blocks)
     return [
         (type(s).__name__, len(s.resnets), [len(a.transformer_blocks) for a in getattr(s, "attentions", [])])
         for s in stages
-    ] + [blk.dim for blk in transformer_blocks(unet)]
+    ]
 
 
 @dataclass

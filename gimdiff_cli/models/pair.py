@@ -26,6 +26,11 @@ noisy input (conv_in takes 2 x geometry_channels). Training feeds it zeros, or f
 of the samples the branch's own x0 from a first, gradient-free pass (train/stages.py); sampling
 feeds each step the previous step's prediction (sampling/streams.py `with_self_condition`). For
 x0-predicting (patch) branches, whose output is that estimate.
+
+**Width** (`geometry_width`, an extension of the paper's clone): the geometry branch may be a whole
+number of times wider than the base, every block and layer kept, so that it pairs block for block;
+each exchange layer then maps the base's C channels and the branch's width x C between the two.
+Width 1 is the clone, with the same parameters and state-dict shapes as before the option existed.
 """
 
 from __future__ import annotations
@@ -46,12 +51,15 @@ CONFIG_FORMAT = "gimdiff.collaborative_unet/1"
 
 
 class CommunicationLayer(nn.Module):
-    """One bidirectional exchange: two per-token Linear(2C -> C) on [h_base; h_geometry], zero-init."""
+    """One bidirectional exchange on [h_base; h_geometry], zero-init: per token, Linear(Cb + Cg -> Cb)
+    into the base and Linear(Cb + Cg -> Cg) into the geometry branch (Cg = Cb for a clone; a wider
+    geometry branch, `geometry_width`, has Cg = width x Cb)."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, geometry_dim: int | None = None):
         super().__init__()
-        self.geometry_to_base = nn.Linear(2 * dim, dim)  # W_gb
-        self.base_to_geometry = nn.Linear(2 * dim, dim)  # W_bg
+        geometry_dim = dim if geometry_dim is None else int(geometry_dim)
+        self.geometry_to_base = nn.Linear(dim + geometry_dim, dim)  # W_gb
+        self.base_to_geometry = nn.Linear(dim + geometry_dim, geometry_dim)  # W_bg
         for layer in (self.geometry_to_base, self.base_to_geometry):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -70,12 +78,20 @@ def _plain(config: Any) -> dict:
     return json.loads(json.dumps(dict(config)))
 
 
-def geometry_config_from_base(base_config: Any, geometry_channels: int, self_condition: bool = False) -> dict:
+def geometry_config_from_base(base_config: Any, geometry_channels: int, self_condition: bool = False,
+                              width: int = 1) -> dict:
     """The geometry clone's UNet config: the base's, with geometry-latent in/out channels (twice as
-    many in with `self_condition`: the noisy latent and the previous x0 estimate)."""
+    many in with `self_condition`: the noisy latent and the previous x0 estimate) and, for `width`
+    > 1, every block `width` times as wide (the same blocks, layers and attention heads: the
+    exchange layers map between the two widths)."""
+    width = int(width)
+    if width < 1:
+        raise ValueError(f"geometry width {width}: want a whole number >= 1")
     cfg = {k: v for k, v in _plain(base_config).items() if not k.startswith("_")}
     cfg.update(in_channels=geometry_channels * (2 if self_condition else 1), out_channels=geometry_channels,
                encoder_hid_dim=None, encoder_hid_dim_type=None)
+    if width != 1:
+        cfg["block_out_channels"] = [int(c) * width for c in cfg["block_out_channels"]]
     return cfg
 
 
@@ -104,6 +120,7 @@ class CollaborativeUNet(nn.Module):
         gradient_checkpointing: bool = False,
         geometry_head: dict | None = None,
         geometry_self_condition: bool = False,
+        geometry_width: int = 1,
     ):
         super().__init__()
         from diffusers import UNet2DConditionModel
@@ -111,7 +128,10 @@ class CollaborativeUNet(nn.Module):
         lockstep.check_supported(base, "base")
         inputs = geometry_channels * (2 if geometry_self_condition else 1)
         if geometry_config is None:
-            geometry_config = geometry_config_from_base(base.config, geometry_channels, geometry_self_condition)
+            geometry_config = geometry_config_from_base(base.config, geometry_channels, geometry_self_condition,
+                                                        geometry_width)
+        elif geometry_width != 1:
+            raise ValueError("geometry_width is for a fresh geometry branch; a geometry_config holds its own widths")
         elif geometry_config.get("in_channels") != inputs or geometry_config.get("out_channels") != geometry_channels:
             raise ValueError(
                 f"geometry config has in_channels={geometry_config.get('in_channels')!r} and out_channels="
@@ -123,11 +143,13 @@ class CollaborativeUNet(nn.Module):
         if not geometry_cross_attention:
             _strip_cross_attention(geometry)
         if lockstep.structure(base) != lockstep.structure(geometry):
-            raise ValueError("geometry config does not pair with the base: block types, widths or layer counts differ")
+            raise ValueError("geometry config does not pair with the base: block types or layer counts differ")
 
         self.base = base.requires_grad_(False).eval()
         self.geometry = geometry
-        self.communication = nn.ModuleList(CommunicationLayer(blk.dim) for blk in lockstep.transformer_blocks(base))
+        self.communication = nn.ModuleList(
+            CommunicationLayer(b.dim, g.dim)
+            for b, g in zip(lockstep.transformer_blocks(base), lockstep.transformer_blocks(geometry)))
         self.geometry_channels = int(geometry_channels)
         self.geometry_cross_attention = bool(geometry_cross_attention)
         self.geometry_self_condition = bool(geometry_self_condition)

@@ -82,10 +82,15 @@ class BaseModelConfig:
     # models/pair.py): zeros or, for half of the training samples, a first gradient-free pass's; at
     # sampling, the previous step's prediction.
     geometry_self_condition: bool = False
+    # Only for an SD folder (a bundle start must have this width already): the geometry branch this
+    # many times as wide as the base, block for block (models/pair.py); 1 is the paper's clone.
+    geometry_width: int = 1
 
     def __post_init__(self):
         if self.geometry_self_condition and self.geometry_encoding != "patch":
             raise ValueError("geometry_self_condition: only for geometry_encoding 'patch' (an x0-predicting branch)")
+        if isinstance(self.geometry_width, bool) or not isinstance(self.geometry_width, int) or self.geometry_width < 1:
+            raise ValueError(f"geometry_width: want a whole number >= 1, got {self.geometry_width!r}")
         if self.geometry_encoding not in ("vae", "patch"):
             raise ValueError(f"geometry_encoding: want 'vae' or 'patch', got {self.geometry_encoding!r}")
         if not (self.geometry_scale > 0 and math.isfinite(self.geometry_scale)):

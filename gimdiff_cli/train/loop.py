@@ -154,7 +154,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, emit, dist: Dist) -> P
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     bundle = stages.start_bundle(Path(cfg.base.path), run_dir, dist.main, dist.barrier,
                                  cfg.base.geometry_cross_attention, cfg.seed, cfg.base.geometry_encoding,
-                                 cfg.base.geometry_scale, geometry_self_condition=cfg.base.geometry_self_condition)
+                                 cfg.base.geometry_scale, geometry_self_condition=cfg.base.geometry_self_condition,
+                                 geometry_width=cfg.base.geometry_width)
     models = stages.open_models(bundle, dist.device)
     kinds = [s.kind for s in cfg.stages]
     stage_i, stage_step, state = 0, 0, None

@@ -473,7 +473,7 @@ def set_latent_scale(vae: nn.Module, stats: torch.Tensor) -> tuple[float, float]
 
 def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cross_attention: bool = False,
                  seed: int = 0, geometry_encoding: str = "vae", geometry_scale: float = 1.0,
-                 geometry_self_condition: bool = False) -> Path:
+                 geometry_self_condition: bool = False, geometry_width: int = 1) -> Path:
     """The bundle to start from: `base` itself, or an SD folder made into RUN_DIR/init_bundle by
     init-model (rank 0 builds it, the others wait at `barrier`)."""
     from gimdiff_cli.bundle_index import INDEX
@@ -494,6 +494,13 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
                 "geometry_self_condition", False):
             raise InputError(f"{base}: base.geometry_self_condition is for SD folders; this bundle's pair is not "
                              "self-conditioned (leave it out, or start from an SD folder)")
+        if geometry_width != 1:
+            pair = read_json_object(base / components["pair"] / "config.json")
+            have = [g // b for g, b in zip(pair["geometry"]["block_out_channels"], pair["base"]["block_out_channels"])]
+            if have != [geometry_width] * len(have):
+                raise InputError(f"{base}: base.geometry_width {geometry_width} is for SD folders; this bundle's geometry "
+                                 f"branch has widths {pair['geometry']['block_out_channels']} against the base's "
+                                 f"{pair['base']['block_out_channels']} (leave it out, or start from an SD folder)")
         return base
     if not (base / "model_index.json").is_file():
         raise InputError(f"{base}: base.path is neither a gimdiff bundle ({INDEX}) nor an SD folder (model_index.json)")
@@ -503,7 +510,7 @@ def start_bundle(base: Path, run_dir: Path, is_main: bool, barrier, geometry_cro
 
         init_model(base, out, geometry_cross_attention=geometry_cross_attention, seed=seed,
                    geometry_encoding=geometry_encoding, geometry_scale=geometry_scale,
-                   geometry_self_condition=geometry_self_condition)
+                   geometry_self_condition=geometry_self_condition, geometry_width=geometry_width)
     barrier()
     return out
 
