@@ -1,8 +1,8 @@
 """Do a model's objects vary in proportion as much as real ones, and does one denoising call keep them?
 
     python benchmarks/proportions.py [--model BUNDLE] [--per-category 24] [--categories chair,lamp]
-        [--timesteps 0,49,300] [--descent 149,299,499] [--validation] [--work DIR] [--slots TEMPLATES.json]
-        [--json OUT.json]
+        [--timesteps 0,49,300] [--descent 149,299,499] [--no-samples] [--validation] [--work DIR]
+        [--slots TEMPLATES.json] [--json OUT.json]
 
 Proportions: the extents of an object's bounding box over its longest one (three numbers in
 [0, 1], one of them 1), per axis of the object's own frame (y up).
@@ -22,6 +22,8 @@ Proportions: the extents of an object's bounding box over its longest one (three
   trailing steps): the same noised references, then deterministic DDIM down the rest of the grid
   (denoise_quality.py's `descent`), the same slope: below the one-call slope at t0 if the later
   steps shrink again what the model read at t0, equal if the trajectory keeps it.
+
+`--no-samples` leaves the samples out (the one-call tables alone: minutes for a torch bundle).
 
 Axes whose references vary by less than MIN_STD are left out (the longest axis, which is 1 for
 every object, among them). Session 20 found the default model's samples at about half the
@@ -144,6 +146,7 @@ def main() -> None:
     ap.add_argument("--categories", default="all", help="comma list, or all")
     ap.add_argument("--timesteps", default="0,49,300", help="one-call timesteps ('' skips the table)")
     ap.add_argument("--descent", default="", help="timesteps of the sampling grid to descend from ('' none; e.g. 149,299,499)")
+    ap.add_argument("--no-samples", action="store_true", help="only the one-call and descent tables")
     ap.add_argument("--validation", action="store_true", help="eval_default.py's validation prompts and their references")
     ap.add_argument("--work", type=Path, help="shape_quality.py's cache folder (references reused)")
     ap.add_argument("--slots", type=Path, metavar="TEMPLATES.json",
@@ -174,8 +177,9 @@ def main() -> None:
     sets = (sq.slotted_set(work, ref_seed, categories, args.per_category, resolution, slots) if slots
             else sq.synth_set(work, ref_seed, categories, args.per_category, resolution, 4))
     refs = reference_proportions(sets)
-    samples = sample_proportions(backend, categories, args.per_category, settings, args.validation)
-    spread = {c: spread_row(samples[c], refs[c]) for c in categories}
+    samples = None if args.no_samples else sample_proportions(backend, categories, args.per_category, settings,
+                                                                 args.validation)
+    spread = {c: spread_row(samples[c], refs[c]) for c in categories} if samples else None
 
     timesteps = [int(t) for t in args.timesteps.split(",") if t.strip()]
     calls, torch_model = {}, sq.roundtrip_model(Path(model))
@@ -191,18 +195,20 @@ def main() -> None:
         f"{k if k.startswith('descent') else 'one call ' + k}: slope (corr)" for k in keys]
     rows = []
     for c in categories:
-        s = spread[c]
-        rows.append([c, " ".join(f"{r:.2f}" for r in s["std_ratio"]), " ".join(f"{m:+.3f}" for m in s["mean_shift"])]
+        s = spread[c] if spread else {"std_ratio": [], "mean_shift": []}
+        rows.append([c, " ".join(f"{r:.2f}" for r in s["std_ratio"]) or "-",
+                     " ".join(f"{m:+.3f}" for m in s["mean_shift"]) or "-"]
                     + [f"{slopes[c][k]['slope']:.2f} ({slopes[c][k]['corr']:.2f})" for k in keys])
-    mean_ratio = float(np.mean([np.mean(spread[c]["std_ratio"]) for c in categories]))
-    rows.append(["mean", f"{mean_ratio:.2f}", ""] + [f"{np.mean([slopes[c][k]['slope'] for c in categories]):.2f}"
-                                                    for k in keys])
+    mean_ratio = float(np.mean([np.mean(spread[c]["std_ratio"]) for c in categories])) if spread else None
+    rows.append(["mean", "-" if mean_ratio is None else f"{mean_ratio:.2f}", ""]
+                + [f"{np.mean([slopes[c][k]['slope'] for c in categories]):.2f}" for k in keys])
     print(table(header, rows))
     if args.json:
         doc = {"machine": machine(), "model": str(model), "per_category": args.per_category,
                "prompts": "validation" if args.validation else "reported", "timesteps": timesteps, "descents": descents,
                "spread": spread, "mean_std_ratio": mean_ratio, "one_call": slopes,
-               "proportions": {c: {"references": refs[c].tolist(), "samples": samples[c].tolist()} for c in categories}}
+               "proportions": {c: {"references": refs[c].tolist(),
+                                   **({"samples": samples[c].tolist()} if samples else {})} for c in categories}}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=1) + "\n")
         print(f"json: {args.json}")

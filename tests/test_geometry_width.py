@@ -80,3 +80,35 @@ def test_a_wide_run_trains_and_both_forms_generate_alike(tmp_path):
     assert (a.mask != b.mask).mean() < 0.01
     both = a.mask & b.mask
     assert both.any() and np.abs(a.xyz[both] - b.xyz[both]).max() < 1e-3
+
+
+def test_a_fresh_branch_keeps_the_base_and_starts_the_geometry_as_init_model_does(sd, tmp_path):
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.models.init_model import init_model
+    from gimdiff_cli.train.checkpoint import write_bundle
+    from gimdiff_cli.train.fresh_branch import fresh_branch, main
+    from gimdiff_cli.train.stages import open_models
+
+    start, _ = init_model(sd, tmp_path / "start", geometry_encoding="patch")
+    trained = load_bundle(start)
+    with torch.no_grad():  # stand-ins for training: the base and exchange layers moved off their initial values
+        for p in [*trained.pair.base.parameters(), *trained.pair.communication.parameters()]:
+            p.add_(0.01)
+    models = open_models(start, torch.device("cpu"))
+    models.pair = trained.pair
+    write_bundle(tmp_path / "trained", models, (), 0)
+
+    same = load_bundle(fresh_branch(tmp_path / "trained", tmp_path / "fresh1", width=1, seed=0))
+    original = load_bundle(start)
+    for a, b in zip(same.pair.base.state_dict().values(), trained.pair.base.state_dict().values()):
+        assert torch.equal(a, b)  # the trained base is kept
+    for a, b in zip(same.pair.geometry.state_dict().values(), original.pair.geometry.state_dict().values()):
+        assert torch.equal(a, b)  # the branch starts exactly as init-model's of the same seed
+    assert all(torch.count_nonzero(p) == 0 for p in same.pair.communication.parameters())
+
+    main([str(tmp_path / "trained"), str(tmp_path / "fresh2"), "--width", "2"])
+    base, geometry = widths(tmp_path / "fresh2")
+    assert geometry == [2 * c for c in base]
+    with pytest.raises(SystemExit, match="whole number"):
+        main([str(tmp_path / "trained"), str(tmp_path / "bad"), "--width", "0"])
+    assert not (tmp_path / "bad").exists()
