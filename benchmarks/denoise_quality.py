@@ -37,6 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, table  # noqa: E402  (sets one thread per library before numpy)
 
 import numpy as np  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
+
+if TYPE_CHECKING:
+    import torch
 
 import shape_quality as sq  # noqa: E402
 from gimdiff_cli import shape_metrics as sm  # noqa: E402
@@ -74,6 +78,23 @@ def encode(bundle, paths, captions, resolution: int, azimuth: str):
         za = (vae.encode(albedo).latent_dist.mean - shift) * float(vae.config.scaling_factor)
         ctx = bundle.text.encode(list(captions)).float()
     return zg, za, ctx
+
+
+def open_patch_bundle(path: Path, what: str):
+    """A torch bundle with a patch geometry codec -> (bundle, schedule, azimuth, resolution, the
+    extraction smoothing of its generated GIMs); exits with one line for a geometry-VAE bundle
+    (`what`: what the calling benchmark does with x0)."""
+    from gimdiff_cli.api import model_smoothing
+    from gimdiff_cli.models.bundle import load_bundle
+    from gimdiff_cli.models.patch_codec import is_patch_config
+    from gimdiff_cli.sampling.schedule import Schedule
+
+    bundle = load_bundle(path)
+    if not is_patch_config(bundle.geometry_vae.config):
+        sys.exit(f"{path}: its geometry encoding is a VAE; this benchmark {what} patch bundles")
+    defaults = bundle.index.get("defaults", {})
+    return (bundle, Schedule.from_config(bundle.scheduler_config), bundle.index.get("geometry", {}).get("azimuth", "cossin"),
+            int(defaults.get("resolution", 64)), model_smoothing(defaults))
 
 
 def noised(schedule, zg, za, t: int):
@@ -196,20 +217,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
 
-    from gimdiff_cli.api import model_smoothing
-    from gimdiff_cli.models.bundle import load_bundle
-    from gimdiff_cli.models.patch_codec import is_patch_config
-    from gimdiff_cli.sampling.schedule import Schedule
     from gimdiff_cli.synth.categories import CATEGORIES
     from gimdiff_cli.train.data import read_items
 
-    bundle = load_bundle(args.model)
-    if not is_patch_config(bundle.geometry_vae.config):
-        sys.exit(f"{args.model}: its geometry encoding is a VAE; this benchmark reads x0 from patch bundles")
-    schedule = Schedule.from_config(bundle.scheduler_config)
-    azimuth = bundle.index.get("geometry", {}).get("azimuth", "cossin")
-    resolution = int(bundle.index.get("defaults", {}).get("resolution", 64))
-    smoothing = model_smoothing(bundle.index.get("defaults", {}))
+    bundle, schedule, azimuth, resolution, smoothing = open_patch_bundle(args.model, "reads x0 from")
     if args.smooth is not None:
         smoothing["smooth"] = args.smooth
     doc = {"machine": machine(), "model": str(args.model), "x0": [], "one_step": []}

@@ -131,32 +131,21 @@ def main() -> None:
     import torch
 
     import denoise_quality as dq
-    from gimdiff_cli.api import model_smoothing
-    from gimdiff_cli.mesh import extract_mesh
     from gimdiff_cli.model_card import read_card, slot_templates
-    from gimdiff_cli.models.bundle import load_bundle
-    from gimdiff_cli.models.patch_codec import is_patch_config
-    from gimdiff_cli.sampling.schedule import Schedule
     from gimdiff_cli.synth.categories import CATEGORIES
     from gimdiff_cli.train.data import read_items, unrotated_arrays
 
-    bundle = load_bundle(args.model)
+    bundle, schedule, azimuth, resolution, smoothing = dq.open_patch_bundle(args.model, "probes")
     codec = bundle.geometry_vae
-    if not is_patch_config(codec.config):
-        sys.exit(f"{args.model}: its geometry encoding is a VAE; this benchmark probes patch bundles")
     categories = list(CATEGORIES) if args.categories == "all" else args.categories.split(",")
-    schedule = Schedule.from_config(bundle.scheduler_config)
-    azimuth = bundle.index.get("geometry", {}).get("azimuth", "cossin")
-    resolution = int(bundle.index.get("defaults", {}).get("resolution", 64))
-    settings = {**sq.DEFAULT_EXTRACT, **model_smoothing(bundle.index.get("defaults", {}))}
+    settings = {**sq.DEFAULT_EXTRACT, **smoothing}
     slots = args.slots or slot_templates(read_card(args.model))
     ref_seed = sq.VALIDATION_SEEDS[0] if args.validation else sq.REF_SEED
     sets = sq.slotted_set(args.work, ref_seed, categories, args.per_category, resolution, slots)
     refs = pr.reference_proportions(sets)
 
     def read(latents: np.ndarray) -> np.ndarray:
-        gims = dq.to_gims(codec, torch.from_numpy(np.ascontiguousarray(latents, dtype=np.float32)), azimuth)
-        return np.array([pr.mesh_proportions(extract_mesh(g, **settings)) for g in gims])
+        return pr.latent_proportions(codec, latents, azimuth, settings)
 
     items = read_items(args.data)
     pick = np.random.default_rng(0).choice(len(items), min(args.train_objects, len(items)), replace=False)

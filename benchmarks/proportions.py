@@ -61,6 +61,18 @@ def mesh_proportions(mesh) -> np.ndarray:
     return proportions(v[np.unique(f)] if len(f) else v[:0])
 
 
+def latent_proportions(codec, latents, azimuth: str, settings: dict) -> np.ndarray:
+    """Patch latents (B, C, h, w), torch or numpy -> (B, 3) proportions of their extracted meshes."""
+    import torch
+
+    import denoise_quality as dq
+    from gimdiff_cli.mesh import extract_mesh
+
+    if isinstance(latents, np.ndarray):
+        latents = torch.from_numpy(np.ascontiguousarray(latents, dtype=np.float32))
+    return np.array([mesh_proportions(extract_mesh(g, **settings)) for g in dq.to_gims(codec, latents, azimuth)])
+
+
 def spread_row(samples: np.ndarray, refs: np.ndarray) -> dict:
     """(n, 3) and (m, 3) proportions -> per kept axis the std ratio and the mean shift."""
     keep = np.nanstd(refs, axis=0) >= MIN_STD
@@ -110,7 +122,6 @@ def one_call_proportions(bundle_path: Path, sets, timesteps: list[int], settings
     of the x0 at the end of a descent from t0 (module docstring)."""
     import denoise_quality as dq
 
-    from gimdiff_cli.mesh import extract_mesh
     from gimdiff_cli.models.bundle import load_bundle
     from gimdiff_cli.sampling.schedule import Schedule
 
@@ -123,8 +134,7 @@ def one_call_proportions(bundle_path: Path, sets, timesteps: list[int], settings
         raise SystemExit(f"--descent: want timesteps of the sampling grid {grid.tolist()}")
 
     def read(latents) -> np.ndarray:
-        return np.array([mesh_proportions(extract_mesh(g, **settings))
-                         for g in dq.to_gims(bundle.geometry_vae, latents, azimuth)])
+        return latent_proportions(bundle.geometry_vae, latents, azimuth, settings)
 
     out = {}
     for c, items in sets.items():
